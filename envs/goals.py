@@ -1,0 +1,207 @@
+"""The goal library: the paper's evaluation goals as *fold programs*.
+
+A fold program is a sequence of folds in workspace coordinates (metres, conventions of
+:mod:`envs.camera`), executed from the flat, centred towel. Running a program on any backend gives
+that backend's goal image and goal state (``run_program``). Programs are written for the paper's
+30 cm towel and scale with the env's ``towel_size``.
+
+Paper goals (Lee et al. 2020, Fig. 3), all reachable with the training bins (angles in multiples
+of 45 deg, distances 6.5 / 13 / 26 cm):
+
+* ``small_inward``: the bottom-right corner folded a little inward (6.5 cm along the diagonal).
+* ``double_inward``: two opposite corners (bottom-right, top-left) folded inward 13 cm each.
+* ``four_corners_inward``: all four corners folded so their tips meet at the centre (a diamond).
+* ``triangle``: folded once along the diagonal (bottom-right half over the top-left half).
+* ``double_straight``: folded in half (right over left), then in half again (top over bottom):
+  a quarter square of four layers.
+* ``double_triangle``: the triangle, then folded in half again along its symmetry axis: four layers.
+
+Test-time goals, each needing a bin absent from training (paper Fig. 6):
+
+* ``edge_22deg``: the right edge folded 13 cm inward at 157.5 deg (needs 16 rotation bins).
+* ``edge_19cm``: the right edge folded 19.5 cm inward (needs scale 2/3: 13 cm / 0.667).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from envs.base import FoldEnv, FoldStatus, ResetMode, fold_action
+from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
+
+__all__ = [
+    "Fold",
+    "FoldProgram",
+    "GoalResult",
+    "GOALS",
+    "PAPER_GOALS",
+    "TEST_TIME_GOALS",
+    "PROGRAM_TOWEL_SIZE",
+    "fold_to_action",
+    "get_goal",
+    "run_program",
+    "save_goal_sheet",
+]
+
+PROGRAM_TOWEL_SIZE = 0.30  # the programs below are written for the paper's 30 cm towel
+_D = math.sqrt(0.5)  # cos 45 deg
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One fold: pick point ``(x, y)`` in metres, angle in radians, distance in metres."""
+
+    pick: tuple[float, float]
+    angle: float
+    distance: float
+
+    def scaled(self, factor: float) -> "Fold":
+        return Fold((self.pick[0] * factor, self.pick[1] * factor), self.angle, self.distance * factor)
+
+
+@dataclass(frozen=True)
+class FoldProgram:
+    name: str
+    title: str
+    folds: tuple[Fold, ...]
+    description: str = ""
+    test_time: bool = False
+    layers: int = 2  # most layers anywhere in the result
+
+    def for_towel(self, towel_size: float) -> tuple[Fold, ...]:
+        factor = towel_size / PROGRAM_TOWEL_SIZE
+        return tuple(f.scaled(factor) for f in self.folds)
+
+
+def _corner_in(sx: int, sy: int, inset_along_diagonal: float, distance: float) -> Fold:
+    """A fold of the corner ``(sx, sy)`` (signs) toward the centre, picked on the diagonal."""
+    r = 0.15 * math.sqrt(2) - inset_along_diagonal
+    pick = (sx * r * _D, sy * r * _D)
+    return Fold(pick, math.atan2(-sy, -sx) % (2 * math.pi), distance)
+
+
+_PROGRAMS = [
+    FoldProgram(
+        "small_inward", "a) small inward", (_corner_in(1, -1, 0.014, 0.065),),
+        "bottom-right corner folded 6.5 cm toward the centre",
+    ),
+    FoldProgram(
+        "double_inward", "b) double inward", (_corner_in(1, -1, 0.014, 0.13), _corner_in(-1, 1, 0.014, 0.13)),
+        "bottom-right and top-left corners folded 13 cm toward the centre",
+    ),
+    FoldProgram(
+        "four_corners_inward", "c) four corners inward",
+        # pick 4.1 cm in from each tip: the crease then lies at half the half-diagonal and the tip lands at
+        # the centre; 3 mm less inset keeps each crease clear of the flaps already folded.
+        tuple(_corner_in(sx, sy, 0.15 * math.sqrt(2) / 2 - 0.065 - 0.003, 0.13) for sx, sy in ((1, -1), (-1, 1), (1, 1), (-1, -1))),
+        "each corner folded 13 cm toward the centre so the four tips (nearly) meet there",
+    ),
+    FoldProgram(
+        "triangle", "d) triangle", (Fold((0.13 * _D, -0.13 * _D), 0.75 * math.pi, 0.26),),
+        "folded along the diagonal: bottom-right half over the top-left half",
+    ),
+    FoldProgram(
+        "double_straight", "e) double straight", (Fold((0.065, 0.0), math.pi, 0.13), Fold((-0.075, 0.065), 1.5 * math.pi, 0.13)),
+        "right half over the left, then the top over the bottom: a quarter square of four layers",
+        layers=4,
+    ),
+    FoldProgram(
+        "double_triangle", "f) double triangle",
+        (Fold((0.13 * _D, -0.13 * _D), 0.75 * math.pi, 0.26), Fold((0.026, 0.066), 1.25 * math.pi, 0.13)),
+        "the triangle, then its top-right half over its bottom-left half: four layers",
+        layers=4,
+    ),
+    FoldProgram(
+        "edge_22deg", "g) edge at 22.5 deg", (Fold((0.14, -0.05), math.pi - math.pi / 8, 0.13),),
+        "right edge folded 13 cm inward at 157.5 deg, a crease 22.5 deg off the vertical (needs 16 rotation bins)",
+        test_time=True,
+    ),
+    FoldProgram(
+        "edge_19cm", "h) edge 19.5 cm", (Fold((0.14, 0.0), math.pi, 0.195),),
+        "right edge folded 19.5 cm inward (needs scale 2/3)",
+        test_time=True,
+    ),
+]
+
+GOALS: dict[str, FoldProgram] = {p.name: p for p in _PROGRAMS}
+PAPER_GOALS = tuple(p.name for p in _PROGRAMS if not p.test_time)
+TEST_TIME_GOALS = tuple(p.name for p in _PROGRAMS if p.test_time)
+
+
+def get_goal(name: str) -> FoldProgram:
+    try:
+        return GOALS[name]
+    except KeyError:
+        raise ValueError(f"unknown goal {name!r}; the goal library has {sorted(GOALS)}") from None
+
+
+def fold_to_action(env: FoldEnv, fold: Fold) -> torch.Tensor:
+    row, col = env.camera.world_to_pixel(*fold.pick)
+    return fold_action(float(row), float(col), fold.angle, fold.distance)
+
+
+@dataclass
+class GoalResult:
+    program: FoldProgram
+    pixels: np.ndarray  # final RGB image: the goal image
+    fabric_mask: np.ndarray
+    state: dict[str, Any]  # env.get_state() after the last fold
+    frames: list[np.ndarray] = field(default_factory=list)  # image before each fold and after the last
+    actions: list[torch.Tensor] = field(default_factory=list)
+    statuses: list[FoldStatus] = field(default_factory=list)
+    final: Any = None  # the last step's "next" tensordict
+
+
+def run_program(
+    env: FoldEnv, program: FoldProgram | str, *, reset: ResetMode | str = ResetMode.FLAT, goal_pixels=None
+) -> GoalResult:
+    """Reset the env (``reset``; FLAT for goal images), then execute ``program`` fold by fold.
+
+    ``goal_pixels`` sets the episode's goal, so the steps report success against it.
+    """
+    program = get_goal(program) if isinstance(program, str) else program
+    reset_td = {"reset_mode": torch.tensor(int(ResetMode.parse(reset)))}
+    if goal_pixels is not None:
+        reset_td["goal_pixels"] = torch.as_tensor(goal_pixels)
+    td = env.reset(TensorDict(reset_td, batch_size=[]))
+    result = GoalResult(program, td["pixels"].numpy(), td["fabric_mask"].numpy(), {}, [td["pixels"].numpy()])
+    for fold in program.for_towel(env.towel_size):
+        td["action"] = fold_to_action(env, fold)
+        td = env.step(td)["next"]
+        result.actions.append(fold_to_action(env, fold))
+        result.statuses.append(FoldStatus(int(td["fold_status"])))
+        result.frames.append(td["pixels"].numpy())
+    result.pixels = td["pixels"].numpy()
+    result.fabric_mask = td["fabric_mask"].numpy()
+    result.state = env.get_state()
+    result.final = td
+    return result
+
+
+def save_goal_sheet(env: FoldEnv, path, goals=None) -> tuple[dict[str, GoalResult], np.ndarray]:
+    """Run every goal program on ``env`` and save one sheet: each goal's steps, folds drawn as arrows."""
+    names = list(goals or GOALS)
+    results = {name: run_program(env, name) for name in names}
+    width = max(len(r.frames) for r in results.values())
+    images, titles = [], []
+    for name, res in results.items():
+        for i in range(width):
+            if i < len(res.frames):
+                frame = res.frames[i]
+                if i < len(res.actions):
+                    row, col, angle, dist = res.actions[i].tolist()
+                    frame = draw_fold_arrow(upscale(frame), env.camera, row, col, angle, dist)
+                images.append(frame)
+                titles.append(res.program.title if i == len(res.frames) - 1 else f"{res.program.title}: fold {i + 1}")
+            else:
+                images.append(np.full_like(res.frames[-1], 255))
+                titles.append("")
+    sheet = image_sheet(images, titles, columns=width)
+    save_png(path, sheet)
+    return results, sheet

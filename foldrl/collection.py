@@ -1,0 +1,100 @@
+"""Random data collection into a :class:`~foldrl.dataset.FoldDataset`, resumable.
+
+The env soft-resets every ``soft_reset_every`` folds (its ``max_folds`` truncation, with
+``default_reset=SOFT``) and a TorchRL ``Collector`` drives the random policy; each batch of
+transitions is committed to disk before the next fold. Interrupting (Ctrl-C, a kill, a crash)
+loses at most the fold in progress; running the same command again continues where it stopped.
+A resumed session draws fresh random numbers (seeded by the settings' seed and the number of
+transitions already collected), starting with a soft reset.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from torchrl.collectors import Collector
+from torchrl.envs import ParallelEnv
+from tqdm.auto import tqdm
+
+from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
+from foldrl.dataset import FoldDataset
+from foldrl.policies import RandomFoldPolicy
+from foldrl.settings import CollectConfig
+
+__all__ = ["collect", "CollectResult", "save_transition_sheet"]
+
+
+@dataclass
+class CollectResult:
+    path: Path
+    transitions: int
+    collected_now: int
+    seconds: float
+    complete: bool
+
+
+def _session_seed(seed: int, done: int) -> int:
+    return int(np.random.SeedSequence([seed, done]).generate_state(1)[0])
+
+
+def _make_env(cfg: CollectConfig, seed: int):
+    from envs import ResetMode
+
+    return cfg.env.make(default_reset=ResetMode.SOFT, max_folds=cfg.soft_reset_every, seed=seed)
+
+
+def collect(cfg: CollectConfig) -> CollectResult:
+    if cfg.size < 1 or cfg.soft_reset_every < 1 or cfg.workers < 1:
+        raise ValueError(
+            f"size, soft_reset_every and workers must be >= 1, got {cfg.size}, {cfg.soft_reset_every}, {cfg.workers}"
+        )
+    dataset = FoldDataset.open_or_create(cfg.output_dir(), cfg.dataset_settings())
+    start = time.time()
+    done_before = len(dataset)
+    remaining = dataset.size - done_before
+    if remaining <= 0:
+        return CollectResult(dataset.path, len(dataset), 0, 0.0, True)
+    seed = _session_seed(cfg.seed, done_before)
+    if cfg.workers > 1:
+        env = ParallelEnv(cfg.workers, [lambda i=i: _make_env(cfg, seed + i) for i in range(cfg.workers)])
+    else:
+        env = _make_env(cfg, seed)
+    policy = RandomFoldPolicy(cfg.grid.make(), centre_bias=cfg.centre_bias, seed=seed)
+    per_batch = cfg.workers
+    collector = Collector(
+        env, policy, frames_per_batch=per_batch, total_frames=-1, device="cpu",
+        trust_policy=True, auto_register_policy_transforms=False,
+    )
+    dataset.begin_session(seed=seed, workers=cfg.workers)
+    bar = tqdm(total=dataset.size, initial=done_before, desc=f"collecting {dataset.path}", unit="fold", disable=not cfg.progress)
+    try:
+        for batch in collector:
+            take = min(len(dataset) + batch.numel(), dataset.size) - len(dataset)
+            dataset.append(batch.reshape(-1)[:take])
+            bar.update(take)
+            if dataset.complete:
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()
+        dataset.end_session()
+    if cfg.sheet_transitions:
+        save_transition_sheet(dataset, dataset.path / "transitions.png", cfg.sheet_transitions, cfg.env.make().camera)
+    return CollectResult(dataset.path, len(dataset), len(dataset) - done_before, time.time() - start, dataset.complete)
+
+
+def save_transition_sheet(dataset: FoldDataset, path, count: int, camera) -> Path:
+    """Picture of the first ``count`` transitions: before (fold drawn as an arrow) and after."""
+    images, titles = [], []
+    for i in range(min(count, len(dataset))):
+        t = dataset[i]
+        row, col, angle, dist = t["action"].tolist()
+        images.append(draw_fold_arrow(upscale(t["pixels"].numpy()), camera, row, col, angle, dist))
+        images.append(upscale(t["next", "pixels"].numpy()))
+        titles += [f"#{i} fold {np.degrees(angle):.0f} deg {dist * 100:.1f} cm", f"#{i} after"]
+    return save_png(path, image_sheet(images, titles, columns=4))

@@ -1,0 +1,243 @@
+"""The on-disk fold dataset: a TorchRL ``LazyMemmapStorage`` plus a metadata file.
+
+Layout of a dataset directory::
+
+    metadata.json     settings (env, bins, policy, seed, size), versions per session, counters
+    storage/          the LazyMemmapStorage (memory-mapped tensors + storage_metadata.json)
+
+One record per transition (keys):
+
+    pixels uint8[H,W,3], fabric_mask bool[H,W]          observation before the fold
+    action float32[4]                                    (row, col, angle rad, distance m)
+    rotation_index int64[1], scale_index int64[1]        the bins the policy used (-1: none)
+    fold_count int64[1]                                  folds since the last reset
+    next/pixels, next/fabric_mask, next/fold_status      observation after the fold, FoldStatus
+
+Crash safety: rows are written into the memory map first, then the storage length is committed
+with an atomic file replace. A process killed at any point leaves every committed transition
+intact and at most one uncommitted row, which the next session overwrites: nothing is lost or
+duplicated. Settings are fixed at creation; opening with other settings is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
+
+__all__ = ["FoldDataset", "DatasetSettingsError", "RECORD_KEYS", "software_versions"]
+
+FORMAT_VERSION = 1
+RECORD_KEYS = (
+    "pixels",
+    "fabric_mask",
+    "action",
+    "rotation_index",
+    "scale_index",
+    "fold_count",
+    ("next", "pixels"),
+    ("next", "fabric_mask"),
+    ("next", "fold_status"),
+)
+
+
+class DatasetSettingsError(ValueError):
+    """The dataset on disk was made with other settings than the ones asked for."""
+
+
+def _atomic_write_json(path: Path, payload: Any) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class _AtomicCheckpointer(TensorStorageCheckpointer):
+    """TorchRL's storage checkpointer, with the length file written atomically."""
+
+    @staticmethod
+    def _write_metadata(path, metadata, *, is_pytree, length):
+        _atomic_write_json(Path(path) / "storage_metadata.json", {"metadata": metadata, "is_pytree": is_pytree, "len": length})
+
+
+def software_versions() -> dict[str, str]:
+    import numpy
+    import tensordict
+    import torchrl
+
+    import foldrl
+
+    return {
+        "foldrl": foldrl.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "numpy": numpy.__version__,
+    }
+
+
+def _describe_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _describe_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: dataset has {a!r}, asked for {b!r}")
+    return out
+
+
+class FoldDataset:
+    """A fold dataset directory: create it, reopen it to resume, append transitions, sample."""
+
+    def __init__(self, path: Path, metadata: dict, storage: LazyMemmapStorage) -> None:
+        self.path = path
+        self.metadata = metadata
+        self.storage = storage
+        self.replay_buffer = TensorDictReplayBuffer(storage=storage)
+        if len(storage):
+            writer_state = self.replay_buffer.writer.state_dict()
+            writer_state.update(_cursor=len(storage), _write_count=len(storage))
+            self.replay_buffer.writer.load_state_dict(writer_state)
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def open_or_create(cls, path: str | Path, settings: dict) -> "FoldDataset":
+        """Open the dataset at ``path`` if it exists (settings must match exactly), else create it."""
+        path = Path(path)
+        settings = json.loads(json.dumps(settings))  # normalise tuples etc. as stored on disk
+        if "size" not in settings or not isinstance(settings["size"], int) or settings["size"] < 1:
+            raise ValueError(f"dataset settings need an int 'size' >= 1, got {settings.get('size')!r}")
+        if (path / "metadata.json").exists():
+            dataset = cls.open(path)
+            diff = _describe_differences(dataset.metadata["settings"], settings)
+            if diff:
+                raise DatasetSettingsError(
+                    f"refusing to append to the dataset at {path}: it was made with other settings:\n  "
+                    + "\n  ".join(diff)
+                    + "\nUse another output directory, or the dataset's own settings."
+                )
+            return dataset
+        if path.exists() and any(path.iterdir()):
+            raise FileExistsError(f"{path} exists and is not a fold dataset (no metadata.json); refusing to write there")
+        path.mkdir(parents=True, exist_ok=True)
+        metadata = {
+            "format_version": FORMAT_VERSION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "settings": settings,
+            "sessions": [],
+            "counters": {},
+        }
+        _atomic_write_json(path / "metadata.json", metadata)
+        storage = cls._make_storage(path, settings["size"])
+        return cls(path, metadata, storage)
+
+    @classmethod
+    def open(cls, path: str | Path) -> "FoldDataset":
+        path = Path(path)
+        meta_file = path / "metadata.json"
+        if not meta_file.exists():
+            raise FileNotFoundError(f"no fold dataset at {path} (missing {meta_file.name})")
+        metadata = json.loads(meta_file.read_text())
+        if metadata.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{path} has dataset format {metadata.get('format_version')!r}, this code reads {FORMAT_VERSION}")
+        storage = cls._make_storage(path, metadata["settings"]["size"])
+        if (path / "storage" / "storage_metadata.json").exists():
+            storage.loads(path / "storage")
+        return cls(path, metadata, storage)
+
+    @staticmethod
+    def _make_storage(path: Path, size: int) -> LazyMemmapStorage:
+        storage = LazyMemmapStorage(size, scratch_dir=path / "storage", existsok=True, auto_cleanup=False)
+        storage.checkpointer = _AtomicCheckpointer()
+        return storage
+
+    # ------------------------------------------------------------------ contents
+    def __len__(self) -> int:
+        return len(self.storage)
+
+    @property
+    def size(self) -> int:
+        return int(self.metadata["settings"]["size"])
+
+    @property
+    def complete(self) -> bool:
+        return len(self) >= self.size
+
+    def __getitem__(self, index) -> TensorDictBase:
+        if isinstance(index, int) and not (-len(self) <= index < len(self)):
+            raise IndexError(f"transition {index} out of range for a dataset of {len(self)}")
+        return self.storage[index]
+
+    def status_counts(self) -> dict[str, int]:
+        from envs import FoldStatus
+
+        if not len(self):
+            return {}
+        statuses = self.storage[: len(self)]["next", "fold_status"].reshape(-1)
+        return {FoldStatus(int(v)).name: int((statuses == v).sum()) for v in statuses.unique()}
+
+    # ------------------------------------------------------------------ writing
+    def begin_session(self, **info) -> None:
+        self.metadata["sessions"].append(
+            {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "transitions_before": len(self), "versions": software_versions(), **info}
+        )
+        self._write_metadata()
+
+    def append(self, transitions: TensorDictBase) -> None:
+        """Append a batch of transitions (``[N]``) and commit them to disk."""
+        if transitions.batch_dims != 1:
+            raise ValueError(f"append expects a batch [N] of transitions, got batch size {transitions.batch_size}")
+        room = self.size - len(self)
+        if room <= 0:
+            raise ValueError(f"the dataset at {self.path} is full ({self.size} transitions)")
+        record = transitions[:room].select(*RECORD_KEYS, strict=True).cpu()
+        self.replay_buffer.extend(record)
+        self.storage.dumps(self.path / "storage")  # commits the new length atomically
+        counters = self.metadata["counters"]
+        for status in record["next", "fold_status"].reshape(-1).tolist():
+            from envs import FoldStatus
+
+            name = FoldStatus(int(status)).name
+            counters[name] = counters.get(name, 0) + 1
+        if len(self) == self.size or len(self) % 25 == 0:
+            self._write_metadata()
+
+    def end_session(self, **info) -> None:
+        self.metadata["counters"] = self.status_counts()  # exact, recomputed from the data
+        if self.metadata["sessions"]:
+            self.metadata["sessions"][-1].update(
+                ended=time.strftime("%Y-%m-%dT%H:%M:%S%z"), transitions_after=len(self), **info
+            )
+        self._write_metadata()
+
+    def _write_metadata(self) -> None:
+        self.metadata["transitions"] = len(self)
+        _atomic_write_json(self.path / "metadata.json", self.metadata)
+
+    # ------------------------------------------------------------------ reading
+    def sampler_buffer(self, batch_size: int, transform=None) -> TensorDictReplayBuffer:
+        """A replay buffer sampling uniformly from this dataset's storage (read only)."""
+        rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size)
+        if transform is not None:
+            rb.append_transform(transform)
+        return rb

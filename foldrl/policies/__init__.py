@@ -1,0 +1,5 @@
+"""Policies: modules that read fold-env observations and write the physical fold ``action``."""
+
+from foldrl.policies.random_fold import RandomFoldPolicy
+
+__all__ = ["RandomFoldPolicy"]

@@ -1,0 +1,84 @@
+"""Config dataclasses shared by the recipes (parsed by :mod:`foldrl.config`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from envs import FoldEnv, make_env
+from foldrl.action_grid import ActionGrid
+
+__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "COLLECT_PRESETS"]
+
+
+@dataclass
+class EnvConfig:
+    """Which fold env to build and how (the paper's camera and towel by default)."""
+
+    backend: str = "ideal"
+    resolution: int = 200
+    workspace_size: float = 0.33
+    towel_size: float = 0.30
+    flat_jitter_deg: float = 2.0
+    flat_jitter_m: float = 0.004
+
+    def make(self, **kwargs) -> FoldEnv:
+        return make_env(
+            self.backend,
+            resolution=self.resolution,
+            workspace_size=self.workspace_size,
+            towel_size=self.towel_size,
+            flat_jitter_deg=self.flat_jitter_deg,
+            flat_jitter_m=self.flat_jitter_m,
+            **kwargs,
+        )
+
+
+@dataclass
+class GridConfig:
+    """Rotation x scale bins (paper, training: 8 x {2, 1, 0.5}, unit fold 13 cm)."""
+
+    rotations: int = 8
+    scales: tuple[float, ...] = (2.0, 1.0, 0.5)
+    unit_distance: float = 0.13
+
+    def make(self) -> ActionGrid:
+        return ActionGrid(rotations=self.rotations, scales=self.scales, unit_distance=self.unit_distance)
+
+
+@dataclass
+class CollectConfig:
+    """``recipes/collect.py``: random folds into an on-disk dataset."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    size: int = 300  # transitions (paper: 300, one hour on the real robot)
+    out: str = ""  # dataset directory; default data/random_<backend>_<resolution>px
+    seed: int = 0
+    soft_reset_every: int = 5  # folds between soft resets
+    centre_bias: float = 4.0  # direction bias of the random policy toward the workspace centre
+    workers: int = 1  # parallel envs (TorchRL ParallelEnv) when > 1
+    sheet_transitions: int = 8  # transitions shown in <out>/transitions.png (0: no picture)
+    progress: bool = True
+
+    def output_dir(self) -> str:
+        return self.out or f"data/random_{self.env.backend}_{self.env.resolution}px"
+
+    def dataset_settings(self) -> dict:
+        """What the dataset's contents depend on; a resumed run must match it exactly."""
+        from foldrl.config import config_to_dict
+
+        return {
+            "env": config_to_dict(self.env),
+            "grid": config_to_dict(self.grid),
+            "size": self.size,
+            "seed": self.seed,
+            "soft_reset_every": self.soft_reset_every,
+            "centre_bias": self.centre_bias,
+            "policy": "random",
+        }
+
+
+COLLECT_PRESETS = {
+    "paper": {"env.resolution": 200, "size": 300},
+    "cpu": {"env.resolution": 64},
+}

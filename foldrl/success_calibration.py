@@ -1,0 +1,173 @@
+"""Calibrating the success measure of a fold env: does it accept the goals' own programs, and
+reject everything else?
+
+For every goal of the library, from the standard start (``ResetMode.FLAT_JITTERED``: flat and
+centred up to the env's small random rotation/offset), against the goal image made from the exact
+flat start:
+
+* ``program``: the goal's own fold program, ``trials`` times: the mismatch it ends with, and how
+  often the env's measure calls it a success (must be >= 95%);
+* ``start``: the mismatch of the untouched start (an empty episode must not count);
+* ``other goals``: the smallest mismatch that another goal's program reaches (goals must be told
+  apart);
+* ``random``: the random data-collection policy, ``trials`` episodes of up to ``random_folds`` folds:
+  how often it succeeds (must be rare) and the smallest mismatch it reaches.
+
+The recommended threshold lies midway between the worst per-goal 95th percentile of the program
+mismatch and the smallest mismatch of anything that is not the goal (the start state, another
+goal's program), rounded to 0.005: equal margins on both sides. The report says whether the two
+ranges separate at all.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from envs import FoldEnv, ResetMode
+from envs.goals import GOALS, run_program
+from foldrl.policies import RandomFoldPolicy
+
+__all__ = ["GoalCalibration", "CalibrationReport", "calibrate_success"]
+
+
+@dataclass
+class GoalCalibration:
+    goal: str
+    program_mismatch: list[float]
+    program_successes: int
+    start_mismatch: float
+    other_goals_min: float
+    random_successes: int
+    random_min: float
+
+    @property
+    def trials(self) -> int:
+        return len(self.program_mismatch)
+
+    @property
+    def program_p95(self) -> float:
+        return float(np.percentile(self.program_mismatch, 95))
+
+
+@dataclass
+class CalibrationReport:
+    backend: str
+    resolution: int
+    trials: int
+    random_folds: int
+    measure: dict
+    jitter: dict
+    goals: list[GoalCalibration] = field(default_factory=list)
+
+    @property
+    def worst_program_p95(self) -> float:
+        return max(g.program_p95 for g in self.goals)
+
+    @property
+    def recommended_threshold(self) -> float:
+        return round((self.worst_program_p95 + self.separation) / 2 / 0.005) * 0.005
+
+    @property
+    def separation(self) -> float:
+        """Smallest mismatch of anything that is not the goal (start state or another goal's program)."""
+        return min(min(g.start_mismatch, g.other_goals_min) for g in self.goals)
+
+    def markdown(self) -> str:
+        m = self.measure
+        lines = [
+            f"Backend `{self.backend}` at {self.resolution} px; {self.trials} trials per goal from "
+            f"`FLAT_JITTERED` (rotation +-{self.jitter['deg']} deg, offset +-{self.jitter['m'] * 1000:.0f} mm); "
+            f"random policy: up to {self.random_folds} folds per episode. Measure: max_mismatch "
+            f"{m['max_mismatch']}, shade_tolerance {m['shade_tolerance']}, shade_blur_m {m['shade_blur_m']}, "
+            f"ignore_thinner_than_m {m['ignore_thinner_than_m']}.",
+            "",
+            "| goal | program successes | program mismatch p50 / p95 / max | start mismatch | other goals (min) "
+            "| random successes | random (min) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for g in self.goals:
+            pm = g.program_mismatch
+            lines.append(
+                f"| {g.goal} | {g.program_successes}/{g.trials} | {np.median(pm):.3f} / {g.program_p95:.3f} / "
+                f"{max(pm):.3f} | {g.start_mismatch:.3f} | {g.other_goals_min:.3f} | "
+                f"{g.random_successes}/{g.trials} | {g.random_min:.3f} |"
+            )
+        ok = "separate" if self.worst_program_p95 < self.separation else "do NOT separate"
+        lines += [
+            "",
+            f"Worst program p95 {self.worst_program_p95:.3f}; smallest non-goal mismatch {self.separation:.3f}: the "
+            f"ranges {ok}. Recommended max_mismatch (midway): {self.recommended_threshold:.3f}; in use: "
+            f"{m['max_mismatch']}.",
+        ]
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["recommended_threshold"] = self.recommended_threshold
+        d["separation"] = self.separation
+        return d
+
+
+def _goal_reset(goal: np.ndarray, mode: ResetMode) -> TensorDict:
+    return TensorDict({"reset_mode": torch.tensor(int(mode)), "goal_pixels": torch.from_numpy(goal)}, batch_size=[])
+
+
+def calibrate_success(
+    env: FoldEnv, *, trials: int = 20, random_folds: int = 5, seed: int = 0, goals=None, progress: bool = True
+) -> CalibrationReport:
+    if trials < 1 or random_folds < 1:
+        raise ValueError(f"trials and random_folds must be >= 1, got {trials!r} and {random_folds!r}")
+    names = list(goals or GOALS)
+    env.set_seed(seed)
+    policy = RandomFoldPolicy(seed=seed)
+    goal_images = {n: run_program(env, n, reset=ResetMode.FLAT).pixels for n in names}
+    report = CalibrationReport(
+        backend=env.backend_name,
+        resolution=env.camera.resolution,
+        trials=trials,
+        random_folds=random_folds,
+        measure=asdict(env.success_measure),
+        jitter={"deg": env.flat_jitter_deg, "m": env.flat_jitter_m},
+    )
+    bar = tqdm(total=len(names) * (2 * trials + len(names)), desc="calibrating success", disable=not progress)
+    for name in names:
+        goal = goal_images[name]
+        mismatch, successes = [], 0
+        for _ in range(trials):
+            final = run_program(env, name, reset=ResetMode.FLAT_JITTERED, goal_pixels=goal).final
+            mismatch.append(float(final["goal_mismatch"]))
+            successes += bool(final["success"])
+            bar.update()
+        start = float(env.reset(_goal_reset(goal, ResetMode.FLAT_JITTERED))["goal_mismatch"])
+        others = []
+        for other in names:
+            if other != name:
+                final = run_program(env, other, reset=ResetMode.FLAT_JITTERED, goal_pixels=goal).final
+                others.append(float(final["goal_mismatch"]))
+            bar.update()
+        random_successes, random_min = 0, math.inf
+        for _ in range(trials):
+            td = env.reset(_goal_reset(goal, ResetMode.FLAT_JITTERED))
+            rollout = env.rollout(random_folds, policy, tensordict=td, auto_reset=False, break_when_any_done=True)
+            random_successes += bool(rollout["next", "success"].any())
+            random_min = min(random_min, float(rollout["next", "goal_mismatch"].min()))
+            bar.update()
+        report.goals.append(
+            GoalCalibration(
+                goal=name,
+                program_mismatch=mismatch,
+                program_successes=successes,
+                start_mismatch=start,
+                other_goals_min=min(others) if others else math.inf,
+                random_successes=random_successes,
+                random_min=random_min,
+            )
+        )
+    bar.close()
+    return report
