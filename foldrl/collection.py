@@ -10,6 +10,7 @@ transitions already collected), starting with a soft reset.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,7 +60,7 @@ def collect(cfg: CollectConfig) -> CollectResult:
         return CollectResult(dataset.path, len(dataset), 0, 0.0, True)
     seed = _session_seed(cfg.seed, done_before)
     if cfg.workers > 1:
-        env = ParallelEnv(cfg.workers, [lambda i=i: _make_env(cfg, seed + i) for i in range(cfg.workers)])
+        env = ParallelEnv(cfg.workers, [functools.partial(_make_env, cfg, seed + i) for i in range(cfg.workers)])
     else:
         env = _make_env(cfg, seed)
     policy = RandomFoldPolicy(cfg.grid.make(), centre_bias=cfg.centre_bias, seed=seed)

@@ -113,7 +113,8 @@ class FoldDataset:
         self.path = path
         self.metadata = metadata
         self.storage = storage
-        self.replay_buffer = TensorDictReplayBuffer(storage=storage)
+        # the replay buffer installs its checkpointer on the storage: it must be the atomic one
+        self.replay_buffer = TensorDictReplayBuffer(storage=storage, checkpointer=_AtomicCheckpointer())
         if len(storage):
             writer_state = self.replay_buffer.writer.state_dict()
             writer_state.update(_cursor=len(storage), _write_count=len(storage))
@@ -168,7 +169,7 @@ class FoldDataset:
     @staticmethod
     def _make_storage(path: Path, size: int) -> LazyMemmapStorage:
         storage = LazyMemmapStorage(size, scratch_dir=path / "storage", existsok=True, auto_cleanup=False)
-        storage.checkpointer = _AtomicCheckpointer()
+        storage.checkpointer = _AtomicCheckpointer()  # for loads() before the replay buffer exists
         return storage
 
     # ------------------------------------------------------------------ contents
@@ -237,7 +238,7 @@ class FoldDataset:
     # ------------------------------------------------------------------ reading
     def sampler_buffer(self, batch_size: int, transform=None) -> TensorDictReplayBuffer:
         """A replay buffer sampling uniformly from this dataset's storage (read only)."""
-        rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size)
+        rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size, checkpointer=_AtomicCheckpointer())
         if transform is not None:
             rb.append_transform(transform)
         return rb

@@ -1,3 +1,4 @@
+import functools
 import math
 
 import numpy as np
@@ -152,7 +153,7 @@ def test_goal_reward_and_termination(env):
 
 
 def test_parallel_env_rollout():
-    penv = ParallelEnv(2, [lambda: make_env("ideal", resolution=32, seed=1), lambda: make_env("ideal", resolution=32, seed=2)])
+    penv = ParallelEnv(2, [functools.partial(make_env, "ideal", resolution=32, seed=s) for s in (1, 2)])
     try:
         rollout = penv.rollout(4, RandomFoldPolicy(seed=0))
         assert rollout.batch_size == torch.Size([2, 4])

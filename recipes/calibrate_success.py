@@ -1,0 +1,69 @@
+"""Calibrate the success measure of a backend, and save the goal sheet.
+
+    python recipes/calibrate_success.py                          # analytic env, 200 px, 20 trials per goal
+    python recipes/calibrate_success.py --env.resolution=64 --trials=20
+    python recipes/calibrate_success.py --write_docs=true        # also rewrite docs/success_calibration_<backend>_<res>px.md
+
+Prints, per goal, how often the goal's own fold program succeeds from the standard (jittered flat)
+start, the mismatch of the untouched start and of the other goals' programs, and how often the
+random policy succeeds; and a recommended threshold. Also writes the goal picture sheet.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from envs.goals import save_goal_sheet
+from foldrl.config import ConfigError, parse_config
+from foldrl.settings import EnvConfig
+from foldrl.success_calibration import calibrate_success
+
+
+@dataclass
+class CalibrateConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    trials: int = 20
+    random_folds: int = 5
+    seed: int = 0
+    out: str = "runs/calibration"
+    write_docs: bool = False
+    progress: bool = True
+
+
+def main(argv=None) -> int:
+    try:
+        cfg = parse_config(CalibrateConfig(), argv, prog="recipes/calibrate_success.py")
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    env = cfg.env.make(seed=cfg.seed)
+    tag = f"{cfg.env.backend}_{cfg.env.resolution}px"
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_goal_sheet(env, out / f"goals_{tag}.png")
+    start = time.time()
+    report = calibrate_success(env, trials=cfg.trials, random_folds=cfg.random_folds, seed=cfg.seed, progress=cfg.progress)
+    seconds = time.time() - start
+    text = report.markdown()
+    print(text)
+    print(f"({seconds:.0f} s)")
+    (out / f"calibration_{tag}.json").write_text(json.dumps(report.as_dict(), indent=2))
+    (out / f"calibration_{tag}.md").write_text(text + "\n")
+    if cfg.write_docs:
+        docs = Path("docs")
+        save_goal_sheet(env, docs / f"goals_{tag}.png")
+        (docs / f"success_calibration_{tag}.md").write_text(
+            f"# Success-measure calibration: `{cfg.env.backend}` at {cfg.env.resolution} px\n\n"
+            f"Command: `python recipes/calibrate_success.py --env.backend={cfg.env.backend} "
+            f"--env.resolution={cfg.env.resolution} --trials={cfg.trials} --write_docs=true` "
+            f"({seconds:.0f} s on this machine).\n\n{text}\n"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,33 @@
+import pytest
+
+from foldrl.config import ConfigError, config_to_dict, parse_config
+from foldrl.settings import COLLECT_PRESETS, CollectConfig
+
+
+def test_parse_nested_typed_values_and_presets():
+    cfg = parse_config(
+        CollectConfig(),
+        ["--preset=cpu", "--env.towel_size=0.25", "--grid.scales=2,1.5,1", "--progress=false", "--size", "40"],
+        COLLECT_PRESETS,
+    )
+    assert cfg.env.resolution == 64 and cfg.env.towel_size == 0.25
+    assert cfg.grid.scales == (2.0, 1.5, 1.0) and cfg.progress is False and cfg.size == 40
+    assert CollectConfig().env.resolution == 200  # defaults untouched
+    d = config_to_dict(cfg)
+    assert d["grid"]["scales"] == [2.0, 1.5, 1.0] and d["env"]["backend"] == "ideal"
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--env.resolutoin=64"], "unknown config key --env.resolutoin"),
+        (["--size=many"], "--size='many' is not a valid int"),
+        (["--progress=maybe"], "not a valid bool"),
+        (["--preset=huge"], "unknown preset 'huge'"),
+        (["size=3"], "settings are given as --key=value"),
+        (["--env=3"], "is a group of settings"),
+    ],
+)
+def test_bad_input_names_the_bad_value(argv, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_config(CollectConfig(), argv, COLLECT_PRESETS)

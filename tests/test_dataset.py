@@ -1,0 +1,126 @@
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from foldrl.collection import collect
+from foldrl.config import parse_config
+from foldrl.dataset import DatasetSettingsError, FoldDataset
+from foldrl.settings import COLLECT_PRESETS, CollectConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cfg(out, *extra):
+    return parse_config(CollectConfig(), ["--preset=cpu", f"--out={out}", "--progress=false", *extra], COLLECT_PRESETS)
+
+
+def _row_hashes(ds):
+    data = ds.storage[: len(ds)]
+    out = []
+    for i in range(len(ds)):
+        h = hashlib.sha1()
+        for key in ("pixels", "action", ("next", "pixels")):
+            h.update(data[key][i].numpy().tobytes())
+        out.append(h.hexdigest())
+    return out
+
+
+def test_collect_writes_a_complete_dataset(tmp_path):
+    result = collect(_cfg(tmp_path / "ds", "--size=20"))
+    assert result.transitions == 20 and result.complete
+    ds = FoldDataset.open(tmp_path / "ds")
+    assert len(ds) == 20
+    t = ds[3]
+    assert t["pixels"].shape == (64, 64, 3) and t["pixels"].dtype == torch.uint8
+    assert t["fabric_mask"].dtype == torch.bool and t["action"].shape == (4,)
+    assert t["next", "pixels"].shape == (64, 64, 3)
+    assert 0 <= int(t["rotation_index"]) < 8 and 0 <= int(t["scale_index"]) < 3
+    # soft reset every 5 folds: the fold counter cycles 0..4
+    assert ds.storage[:20]["fold_count"].reshape(-1).tolist() == [0, 1, 2, 3, 4] * 4
+    meta = json.loads((tmp_path / "ds" / "metadata.json").read_text())
+    assert meta["settings"]["env"]["backend"] == "ideal" and meta["settings"]["env"]["resolution"] == 64
+    assert meta["settings"]["grid"]["scales"] == [2.0, 1.0, 0.5]
+    assert meta["sessions"][0]["versions"]["torchrl"] == "0.15.0"
+    assert sum(meta["counters"].values()) == 20
+    assert cv2.imread(str(tmp_path / "ds" / "transitions.png")) is not None
+    # consecutive transitions chain: next observation of fold k is the observation of fold k+1 (same episode)
+    data = ds.storage[:20]
+    assert torch.equal(data["next", "pixels"][0], data["pixels"][1])
+    # the dataset samples as a TorchRL replay buffer
+    batch = ds.sampler_buffer(batch_size=10).sample()
+    assert batch.batch_size == torch.Size([10])
+    # running again on a complete dataset collects nothing and changes nothing
+    before = _row_hashes(ds)
+    assert collect(_cfg(tmp_path / "ds", "--size=20")).collected_now == 0
+    assert _row_hashes(FoldDataset.open(tmp_path / "ds")) == before
+
+
+def test_refuses_other_settings_and_foreign_directories(tmp_path):
+    collect(_cfg(tmp_path / "ds", "--size=5", "--sheet_transitions=0"))
+    with pytest.raises(DatasetSettingsError, match=r"env\.resolution: dataset has 64, asked for 32"):
+        collect(_cfg(tmp_path / "ds", "--size=5", "--env.resolution=32"))
+    with pytest.raises(DatasetSettingsError, match="size: dataset has 5, asked for 9"):
+        collect(_cfg(tmp_path / "ds", "--size=9"))
+    assert len(FoldDataset.open(tmp_path / "ds")) == 5  # untouched
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a fold dataset"):
+        collect(_cfg(tmp_path / "other", "--size=5"))
+    assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
+
+
+def test_parallel_collection(tmp_path):
+    result = collect(_cfg(tmp_path / "ds", "--size=12", "--workers=2", "--sheet_transitions=0"))
+    assert result.transitions == 12
+    ds = FoldDataset.open(tmp_path / "ds")
+    assert len(set(_row_hashes(ds))) == 12
+
+
+def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):
+    out = tmp_path / "ds"
+    size = 600
+    cmd = [sys.executable, str(ROOT / "recipes" / "collect.py"), "--preset=cpu", f"--out={out}", f"--size={size}",
+           "--progress=false", "--sheet_transitions=0"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    length_file = out / "storage" / "storage_metadata.json"
+    deadline = time.time() + 120
+    committed = 0
+    while time.time() < deadline and proc.poll() is None:
+        if length_file.exists():
+            try:
+                committed = json.loads(length_file.read_text())["len"]
+            except (json.JSONDecodeError, OSError):
+                pytest.fail("the committed length file was seen half-written")
+            if committed >= 40:
+                break
+        time.sleep(0.01)
+    assert proc.poll() is None, "collection finished before it could be killed: " + proc.stdout.read().decode()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed = FoldDataset.open(out)
+    n_killed = len(killed)
+    assert 40 <= n_killed < size
+    kept = _row_hashes(killed)
+    del killed
+
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"{size} transitions" in done.stdout
+    ds = FoldDataset.open(out)
+    assert len(ds) == size
+    hashes = _row_hashes(ds)
+    assert hashes[:n_killed] == kept  # every transition committed before the kill is still there, unchanged
+    assert len(set(hashes)) == size  # and none is duplicated
+    sessions = ds.metadata["sessions"]
+    assert len(sessions) == 2 and sessions[1]["transitions_before"] == n_killed
+    assert sum(ds.metadata["counters"].values()) == size

@@ -1,0 +1,98 @@
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from envs import ResetMode, SuccessMeasure, make_env
+from envs.goals import GOALS, PAPER_GOALS, TEST_TIME_GOALS, get_goal, run_program, save_goal_sheet
+from foldrl.success_calibration import calibrate_success
+
+from conftest import RES
+
+
+def test_library_has_the_paper_goals_and_test_time_goals():
+    assert PAPER_GOALS == ("small_inward", "double_inward", "four_corners_inward", "triangle", "double_straight", "double_triangle")
+    assert len(TEST_TIME_GOALS) == 2
+    train_angles = {round(i * math.pi / 4, 6) for i in range(8)}
+    train_distances = {0.065, 0.13, 0.26}
+    for name in PAPER_GOALS:  # reachable with the training bins
+        for f in GOALS[name].folds:
+            assert round(f.angle % (2 * math.pi), 6) in train_angles, (name, f)
+            assert round(f.distance, 6) in train_distances, (name, f)
+    needs = [(round(f.angle % (2 * math.pi), 6) in train_angles, round(f.distance, 6) in train_distances) for n in TEST_TIME_GOALS for f in GOALS[n].folds]
+    assert (False, True) in needs and (True, False) in needs  # one needs a new angle, one a new distance
+    with pytest.raises(ValueError, match="unknown goal 'spiral'"):
+        get_goal("spiral")
+
+
+@pytest.mark.parametrize("name", list(GOALS))
+def test_program_reproduces_its_goal(env, name):
+    goal = run_program(env, name)
+    assert all(s.name == "OK" for s in goal.statuses)
+    again = run_program(env, name, goal_pixels=goal.pixels)
+    np.testing.assert_array_equal(again.pixels, goal.pixels)  # deterministic from the exact flat start
+    assert again.final["success"].item() and again.final["goal_mismatch"].item() == 0.0
+    # the goal state restores exactly
+    env.set_state(goal.state)
+    td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.KEEP))}, []))
+    np.testing.assert_array_equal(td["pixels"].numpy(), goal.pixels)
+
+
+@pytest.mark.parametrize("name, layers", [("double_straight", 4), ("double_triangle", 4), ("triangle", 2)])
+def test_layered_goals_have_stacked_layers(env, name, layers):
+    run_program(env, name)
+    assert env.layer_count().max() == layers
+
+
+def test_success_measure_calibration_on_the_analytic_env():
+    """The calibrated default: own programs succeed in >= 95% from the standard start, the random policy rarely."""
+    env = make_env("ideal", resolution=RES, seed=0)
+    report = calibrate_success(env, trials=20, random_folds=5, progress=False)
+    print("\n" + report.markdown())
+    threshold = env.success_measure.max_mismatch
+    for g in report.goals:
+        assert g.program_successes >= 19, (g.goal, g.program_mismatch)
+        assert g.start_mismatch > threshold, g.goal  # an untouched towel is not the goal
+        assert g.other_goals_min > threshold, g.goal  # goals are told apart
+    random_rate = sum(g.random_successes for g in report.goals) / (len(report.goals) * report.trials)
+    assert random_rate <= 0.10
+    assert report.worst_program_p95 < threshold < report.separation
+
+
+def test_registration_absorbs_small_rigid_offsets_only(env):
+    goal = run_program(env, "triangle")
+    measure = env.success_measure
+    template = measure.prepare(goal.pixels, None, env.camera)
+    h, w = goal.fabric_mask.shape
+    px = env.camera.pixel_size
+
+    def moved(deg, dx_m):
+        m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), deg, 1.0)
+        m[0, 2] += dx_m / px
+        img = cv2.warpAffine(goal.pixels, m, (w, h), flags=cv2.INTER_NEAREST, borderValue=tuple(int(v) for v in goal.pixels[0, 0]))
+        return img, env.fabric_colour.mask(img)
+
+    img, mask = moved(3.0, 0.01)
+    near = measure.score(img, mask, template, env.camera)
+    assert near.success and near.iou < 0.95  # raw IoU drops, the registered mismatch does not
+    img, mask = moved(25.0, 0.0)
+    assert not measure.score(img, mask, template, env.camera).success
+    flat = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT))}, []))
+    assert not measure.score(flat["pixels"].numpy(), flat["fabric_mask"].numpy(), template, env.camera).success
+
+
+def test_success_measure_rejects_bad_settings():
+    with pytest.raises(ValueError, match="max_mismatch"):
+        SuccessMeasure(max_mismatch=-0.1)
+    with pytest.raises(ValueError, match="rotation_step_deg"):
+        SuccessMeasure(rotation_step_deg=0)
+
+
+def test_goal_sheet_is_written(env, tmp_path):
+    results, sheet = save_goal_sheet(env, tmp_path / "goals.png")
+    img = cv2.imread(str(tmp_path / "goals.png"))
+    assert img is not None and img.shape[:2] == sheet.shape[:2]
+    assert set(results) == set(GOALS)
