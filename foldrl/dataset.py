@@ -34,6 +34,8 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
 
+from envs import FoldStatus
+
 __all__ = ["FoldDataset", "DatasetSettingsError", "RECORD_KEYS", "software_versions"]
 
 FORMAT_VERSION = 1
@@ -190,8 +192,6 @@ class FoldDataset:
         return self.storage[index]
 
     def status_counts(self) -> dict[str, int]:
-        from envs import FoldStatus
-
         if not len(self):
             return {}
         statuses = self.storage[: len(self)]["next", "fold_status"].reshape(-1)
@@ -216,8 +216,6 @@ class FoldDataset:
         self.storage.dumps(self.path / "storage")  # commits the new length atomically
         counters = self.metadata["counters"]
         for status in record["next", "fold_status"].reshape(-1).tolist():
-            from envs import FoldStatus
-
             name = FoldStatus(int(status)).name
             counters[name] = counters.get(name, 0) + 1
         if len(self) == self.size or len(self) % 25 == 0:
