@@ -1,0 +1,45 @@
+"""The paper's fully convolutional Q-network.
+
+Encoder: 4 convolutions of 32 filters 5x5, strides 2, 2, 2, 1 (ReLU). Decoder: 2 convolutions of
+32 filters 3x3 interleaved with x2 bilinear upsampling, a third upsampling, then a 1x1 projection to
+``out_channels`` heatmaps (the paper does not name its output layer; a 1x1 projection is the
+minimal one), resized to the exact input size (inputs need not be multiples of 8).
+``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["FoldFCN"]
+
+
+class FoldFCN(nn.Module):
+    def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
+        super().__init__()
+        if in_channels < 1 or out_channels < 1 or width < 1:
+            raise ValueError(f"channels must be >= 1, got in={in_channels}, out={out_channels}, width={width}")
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.encoder = nn.ModuleList(
+            [
+                nn.Conv2d(in_channels, width, 5, stride=2, padding=2),
+                nn.Conv2d(width, width, 5, stride=2, padding=2),
+                nn.Conv2d(width, width, 5, stride=2, padding=2),
+                nn.Conv2d(width, width, 5, stride=1, padding=2),
+            ]
+        )
+        self.decoder = nn.ModuleList([nn.Conv2d(width, width, 3, padding=1), nn.Conv2d(width, width, 3, padding=1)])
+        self.head = nn.Conv2d(width, out_channels, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        size = x.shape[-2:]
+        for conv in self.encoder:
+            x = F.relu(conv(x))
+        for conv in self.decoder:
+            x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+            x = F.relu(conv(x))
+        x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        x = self.head(x)
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)

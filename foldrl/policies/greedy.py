@@ -1,0 +1,50 @@
+"""The greedy fold policy: argmax of a :class:`~foldrl.qfunction.PixelQ` over the action grid.
+
+Reads ``pixels``, ``fabric_mask`` and ``goal_pixels``; writes the physical ``action`` for the env,
+the bins it chose (``rotation_index``, ``scale_index``), its ``q_value``, and -- with
+``keep_heatmaps=True`` -- ``q_heatmap``: the Q-map of the chosen rotation/scale mapped back to the
+original image frame (NaN where the rotated canvas does not reach), for visualisation.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from foldrl.qfunction import PixelQ, observation_input
+
+__all__ = ["GreedyFoldPolicy"]
+
+
+class GreedyFoldPolicy(TensorDictModuleBase):
+    in_keys = ["pixels", "fabric_mask", "goal_pixels"]
+    out_keys = ["action", "rotation_index", "scale_index", "q_value"]
+
+    def __init__(self, q: PixelQ, keep_heatmaps: bool = False) -> None:
+        super().__init__()
+        self.q = q
+        self.keep_heatmaps = keep_heatmaps
+        if keep_heatmaps:
+            self.out_keys = [*self.out_keys, "q_heatmap"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        pixels = tensordict["pixels"]
+        batch = pixels.shape[:-3]
+        x = observation_input(pixels, tensordict["goal_pixels"])
+        mask = tensordict["fabric_mask"].reshape(-1, *pixels.shape[-3:-1])
+        with self.q.evaluating():
+            best, q_maps = self.q.greedy(x, mask)
+            action = self.q.geometry.action_of(best.rot, best.scale, best.row, best.col)
+            tensordict.set("action", action.reshape(*batch, 4))
+            tensordict.set("rotation_index", best.rot.reshape(*batch, 1))
+            tensordict.set("scale_index", best.scale.reshape(*batch, 1))
+            tensordict.set("q_value", best.value.reshape(*batch, 1))
+            if self.keep_heatmaps:
+                rows = []
+                for b in range(x.shape[0]):
+                    j, r = int(best.scale[b]), int(best.rot[b])
+                    chosen = q_maps[j][b : b + 1, r : r + 1]
+                    rows.append(self.q.geometry.unwarp(chosen, torch.tensor([r]), j)[0, 0])
+                tensordict.set("q_heatmap", torch.stack(rows).reshape(*batch, *mask.shape[-2:]))
+        return tensordict

@@ -1,0 +1,161 @@
+"""Pixel-wise goal-conditioned Q-values over the action grid, and greedy decoding.
+
+``PixelQ`` turns the 6-channel (observation, goal) input into Q-maps for every bin:
+
+* **scaled** (the paper's method): for bin (rotation i, scale j) the input is rotated and scaled
+  into its canvas (:class:`~foldrl.action_grid.GridGeometry`) and the network's single heatmap
+  scores "fold this pixel one unit to the right". Any grid works at test time without retraining.
+* **no-scale** (the ablation): the input is only rotated; the network outputs one heatmap per
+  distance. It can only be evaluated at the distances it was trained with.
+
+Picks are restricted to the fabric: a canvas pixel is valid iff it samples the fabric mask. The
+greedy action is the argmax over rotations x scales x valid pixels (:func:`argmax_bins`), decoded
+to a physical fold by the geometry. ``fast=True`` runs the network in channels_last with bf16
+autocast on the CPU.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from foldrl.action_grid import ActionGrid, GridGeometry
+from foldrl.models import FoldFCN
+
+__all__ = ["PixelQ", "Greedy", "argmax_bins", "observation_input"]
+
+
+def observation_input(pixels: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """uint8 ``[..., H, W, 3]`` observation and goal -> float ``[B, 6, H, W]`` in [-0.5, 0.5]."""
+    x = torch.cat([pixels, goal], dim=-1).reshape(-1, *pixels.shape[-3:-1], 6)
+    return x.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+
+
+@dataclass
+class Greedy:
+    value: torch.Tensor  # [B]
+    rot: torch.Tensor  # [B] long
+    scale: torch.Tensor
+    row: torch.Tensor  # transformed-canvas pixel
+    col: torch.Tensor
+
+
+def argmax_bins(q_maps: list[torch.Tensor], valid: list[torch.Tensor]) -> Greedy:
+    """Argmax over (rotation, scale, pixel) of per-scale maps ``[B, n_rot, S_j, S_j]`` where ``valid``.
+
+    A sample without any valid pixel gets value ``-inf`` and the centre pixel of bin (0, 0).
+    """
+    best_v = best_r = best_s = best_row = best_col = None
+    for j, (q, ok) in enumerate(zip(q_maps, valid)):
+        b, n_rot, size, _ = q.shape
+        masked = torch.where(ok, q.float(), torch.full_like(q, float("-inf"), dtype=torch.float32))
+        v, flat = masked.reshape(b, -1).max(dim=1)
+        rot = flat // (size * size)
+        row = (flat % (size * size)) // size
+        col = flat % size
+        if j == 0:
+            best_v, best_r, best_row, best_col = v, rot, row, col
+            best_s = torch.zeros_like(rot)
+            empty = torch.isinf(v)
+            centre = torch.full_like(row, size // 2)
+            best_row = torch.where(empty, centre, best_row)
+            best_col = torch.where(empty, centre, best_col)
+            continue
+        better = v > best_v
+        best_v = torch.where(better, v, best_v)
+        best_r = torch.where(better, rot, best_r)
+        best_s = torch.where(better, torch.full_like(rot, j), best_s)
+        best_row = torch.where(better, row, best_row)
+        best_col = torch.where(better, col, best_col)
+    return Greedy(best_v, best_r, best_s, best_row, best_col)
+
+
+class PixelQ(nn.Module):
+    """Q-maps of one network over an action grid (scaled method or no-scale ablation)."""
+
+    def __init__(self, net: FoldFCN, grid: ActionGrid, resolution: int, scaled: bool = True, fast: bool = False) -> None:
+        super().__init__()
+        expected = 1 if scaled else len(grid.scales)
+        if net.out_channels != expected:
+            raise ValueError(
+                f"{'scaled' if scaled else 'no-scale'} Q needs a network with {expected} output heatmap(s), "
+                f"got {net.out_channels}"
+            )
+        self.net = net
+        self.scaled = scaled
+        self.fast = fast
+        self.geometry = GridGeometry(grid, resolution, scaled=scaled)
+
+    @property
+    def grid(self) -> ActionGrid:
+        return self.geometry.grid
+
+    def with_grid(self, grid: ActionGrid) -> "PixelQ":
+        """The same network over another grid (test-time resolution); the no-scale ablation only
+        at the distances it was trained with."""
+        if not self.scaled and tuple(grid.distances.tolist()) != tuple(self.grid.distances.tolist()):
+            raise ValueError(
+                f"the no-scale ablation outputs one heatmap per trained distance {self.grid.distances.tolist()} "
+                f"and cannot be evaluated at {grid.distances.tolist()}"
+            )
+        return PixelQ(self.net, grid, self.geometry.resolution, scaled=self.scaled, fast=self.fast)
+
+    def _run(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.fast:
+            return self.net(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return self.net(x.contiguous(memory_format=torch.channels_last)).float()
+
+    def maps(self, x: torch.Tensor, rot: torch.Tensor, scale: int) -> torch.Tensor:
+        """Q-maps ``[B, S, S]`` of bins (rot[b], scale) for inputs ``[B, 6, R, R]``."""
+        if self.scaled:
+            return self._run(self.geometry.warp(x, rot, scale))[:, 0]
+        return self._run(self.geometry.warp(x, rot, 0))[:, scale]
+
+    def all_maps(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Q-maps and valid-pick masks of every bin: per scale ``[B, n_rot, S_j, S_j]``."""
+        b = x.shape[0]
+        n_rot = self.grid.rotations
+        rot = torch.arange(n_rot).repeat(b)
+        xs = x.repeat_interleave(n_rot, dim=0)
+        ms = mask.float().reshape(b, 1, *mask.shape[-2:]).repeat_interleave(n_rot, dim=0)
+        q_maps, valid = [], []
+        if self.scaled:
+            for j in range(len(self.grid.scales)):
+                size = self.geometry.canvas(j)
+                q_maps.append(self._run(self.geometry.warp(xs, rot, j))[:, 0].reshape(b, n_rot, size, size))
+                valid.append(self.geometry.warp(ms, rot, j, "nearest", "zeros")[:, 0].reshape(b, n_rot, size, size) > 0.5)
+        else:
+            out = self._run(self.geometry.warp(xs, rot, 0))
+            ok = self.geometry.warp(ms, rot, 0, "nearest", "zeros")[:, 0] > 0.5
+            size = self.geometry.resolution
+            for j in range(len(self.grid.scales)):
+                q_maps.append(out[:, j].reshape(b, n_rot, size, size))
+                valid.append(ok.reshape(b, n_rot, size, size))
+        return q_maps, valid
+
+    def values_at(self, x: torch.Tensor, rot: torch.Tensor, scale: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
+        """Q of each sample's own bin at its canvas pixel: ``[B]`` (the loss's single pixel)."""
+        out = torch.empty(x.shape[0], dtype=torch.float32, device=x.device)
+        for j in scale.unique().tolist():
+            idx = (scale == j).nonzero().reshape(-1)
+            q = self.maps(x[idx], rot[idx], j)
+            out[idx] = q[torch.arange(len(idx)), row[idx], col[idx]].float()
+        return out
+
+    def greedy(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[Greedy, list[torch.Tensor]]:
+        q_maps, valid = self.all_maps(x, mask)
+        return argmax_bins(q_maps, valid), q_maps
+
+    @contextlib.contextmanager
+    def evaluating(self):
+        was = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                yield self
+        finally:
+            self.train(was)

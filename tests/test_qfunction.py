@@ -1,0 +1,97 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from envs import FoldStatus, ResetMode
+from foldrl.action_grid import TEST_GRID, TRAIN_GRID
+from foldrl.models import FoldFCN
+from foldrl.policies import GreedyFoldPolicy
+from foldrl.qfunction import PixelQ, argmax_bins, observation_input
+
+torch.manual_seed(0)
+
+
+@pytest.mark.parametrize("size", [33, 64, 100])
+def test_fcn_keeps_the_input_resolution(size):
+    net = FoldFCN(out_channels=3)
+    out = net(torch.randn(2, 6, size, size))
+    assert out.shape == (2, 3, size, size)
+    assert sum(p.numel() for p in net.parameters()) == (6 * 32 * 25 + 32) + 3 * (32 * 32 * 25 + 32) + 2 * (32 * 32 * 9 + 32) + (32 * 3 + 3)
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+def test_values_at_reads_the_same_pixel_as_all_maps(scaled):
+    q = PixelQ(FoldFCN(out_channels=1 if scaled else 3), TRAIN_GRID, 32, scaled=scaled)
+    x = torch.randn(3, 6, 32, 32)
+    mask = torch.ones(3, 32, 32, dtype=torch.bool)
+    maps, valid = q.all_maps(x, mask)
+    rot, scale = torch.tensor([1, 7, 3]), torch.tensor([0, 2, 1])
+    sizes = q.geometry.canvas_sizes
+    row = torch.tensor([sizes[0] // 3, sizes[2] // 2, sizes[1] - 1])
+    col = torch.tensor([5, 3, 0])
+    got = q.values_at(x, rot, scale, row, col)
+    want = torch.stack([maps[int(scale[b])][b, int(rot[b]), int(row[b]), int(col[b])] for b in range(3)])
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("rot, scale", [(0, 0), (3, 1), (5, 2), (7, 1)])
+def test_a_heatmap_peak_decodes_to_the_right_physical_fold(rot, scale):
+    res = 64
+    q = PixelQ(FoldFCN(), TRAIN_GRID, res)
+    geo = q.geometry
+    pick = (27.0, 35.0)  # original pixel
+    rt, ct = geo.to_transformed(torch.tensor([pick[0]]), torch.tensor([pick[1]]), torch.tensor([rot]), torch.tensor([scale]))
+    maps = [torch.zeros(1, 8, s, s) for s in geo.canvas_sizes]
+    valid = [torch.ones_like(m, dtype=torch.bool) for m in maps]
+    maps[scale][0, rot, int(round(float(rt))), int(round(float(ct)))] = 5.0
+    best = argmax_bins(maps, valid)
+    assert (int(best.rot), int(best.scale)) == (rot, scale) and float(best.value) == 5.0
+    action = geo.action_of(best.rot, best.scale, best.row, best.col)[0]
+    beta = TRAIN_GRID.scales[scale]
+    assert abs(float(action[0]) - pick[0]) <= 0.5 / beta * math.sqrt(2) + 1e-5
+    assert abs(float(action[1]) - pick[1]) <= 0.5 / beta * math.sqrt(2) + 1e-5
+    assert float(action[2]) == pytest.approx(rot * math.pi / 4)
+    assert float(action[3]) == pytest.approx(0.13 / beta)
+    # an invalid (masked) peak is never chosen
+    valid[scale][0, rot] = False
+    assert not (int(argmax_bins(maps, valid).rot) == rot and int(argmax_bins(maps, valid).scale) == scale and float(argmax_bins(maps, valid).value) == 5.0)
+
+
+def test_greedy_policy_acts_on_the_fabric_in_the_env(env):
+    policy = GreedyFoldPolicy(PixelQ(FoldFCN(), TRAIN_GRID, env.camera.resolution), keep_heatmaps=True)
+    td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.SOFT))}, []))
+    td = policy(td)
+    row, col, angle, dist = td["action"].tolist()
+    mask = td["fabric_mask"]
+    r, c = round(row), round(col)
+    assert mask[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2].any()  # on the fabric, to within a pixel
+    assert float(td["q_value"]) == pytest.approx(float(torch.nan_to_num(td["q_heatmap"], nan=-1e9).max()), abs=0.05)
+    out = env.step(td)["next"]
+    assert int(out["fold_status"]) == FoldStatus.OK
+
+
+def test_test_time_grid_for_scaled_only():
+    q = PixelQ(FoldFCN(), TRAIN_GRID, 32)
+    fine = q.with_grid(TEST_GRID)
+    maps, _ = fine.all_maps(torch.randn(1, 6, 32, 32), torch.ones(1, 32, 32, dtype=torch.bool))
+    assert len(maps) == 5 and maps[0].shape[1] == 16 and fine.net is q.net
+    noscale = PixelQ(FoldFCN(out_channels=3), TRAIN_GRID, 32, scaled=False)
+    assert noscale.with_grid(TRAIN_GRID.__class__(rotations=16)).grid.rotations == 16
+    with pytest.raises(ValueError, match="cannot be evaluated at"):
+        noscale.with_grid(TEST_GRID)
+    with pytest.raises(ValueError, match="needs a network with 3 output"):
+        PixelQ(FoldFCN(), TRAIN_GRID, 32, scaled=False)
+
+
+def test_bf16_channels_last_keeps_the_argmax():
+    net = FoldFCN()
+    pix = torch.randint(0, 255, (4, 48, 48, 3), dtype=torch.uint8)
+    x = observation_input(pix, pix.flip(1))
+    mask = torch.ones(4, 48, 48, dtype=torch.bool)
+    ref, ref_maps = PixelQ(net, TRAIN_GRID, 48).greedy(x, mask)
+    fast, fast_maps = PixelQ(net, TRAIN_GRID, 48, fast=True).greedy(x, mask)
+    for a, b in zip(ref_maps, fast_maps):
+        assert (a - b).abs().max() <= 0.02 * a.abs().max() + 1e-3
+    assert (ref.value - fast.value).abs().max() <= 0.02 * ref.value.abs().max() + 1e-3
