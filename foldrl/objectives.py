@@ -1,0 +1,87 @@
+"""The goal-conditioned pixel-wise DQN objective as a TorchRL ``LossModule``.
+
+For a batch of (relabelled) transitions:
+
+* ``Q(s, a)`` is read at the single pixel of the taken action in its own rotated/scaled canvas
+  (:meth:`GridGeometry.bins_of`); transitions whose pick falls off that canvas are left out;
+* the target is ``y = r + gamma * Q_target(s', argmax_a' Q(s', a'))`` (double DQN: the online
+  network picks over all rotations x scales x fabric pixels of ``s'``, the target network scores it),
+  with no bootstrap where the relabelled goal is reached (``terminated``);
+* Huber loss, ``gamma = 0.5`` (the paper). The target network's parameters are TorchRL's
+  ``target_value_network_params``, kept by a ``HardUpdate``/``SoftUpdate`` updater.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictParams
+from torch.nn import functional as F
+from torchrl.objectives import LossModule
+
+from foldrl.qfunction import PixelQ, observation_input
+
+__all__ = ["FoldDQNLoss"]
+
+
+class FoldDQNLoss(LossModule):
+    value_network: PixelQ
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(self, q: PixelQ, gamma: float = 0.5, huber_delta: float = 1.0) -> None:
+        super().__init__()
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
+        self.gamma = float(gamma)
+        self.huber_delta = float(huber_delta)
+        self.convert_to_functional(q, "value_network", create_target_params=True)
+
+    @property
+    def q(self) -> PixelQ:
+        return self.value_network
+
+    @contextlib.contextmanager
+    def online(self):
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            yield self.value_network
+
+    def export_q(self) -> PixelQ:
+        """A standalone copy of the online Q (for acting and evaluation)."""
+        import copy
+
+        with self.online() as q:
+            return copy.deepcopy(q)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        q = self.value_network
+        x = observation_input(tensordict["pixels"], tensordict["goal_pixels"])
+        x_next = observation_input(tensordict["next", "pixels"], tensordict["next", "goal_pixels"])
+        next_mask = tensordict["next", "fabric_mask"]
+        rot, scale, row, col, inside = q.geometry.bins_of(tensordict["action"])
+        with self.value_network_params.to_module(q, preserve_module_state=False):
+            q_sa = q.values_at(x, rot, scale, row, col)
+        with torch.no_grad():
+            with self.value_network_params.data.to_module(q, preserve_module_state=False):
+                best, _ = q.greedy(x_next, next_mask)
+            with self.target_value_network_params.to_module(q, preserve_module_state=False):
+                q_next = q.values_at(x_next, best.rot, best.scale, best.row, best.col)
+            q_next = torch.where(torch.isinf(best.value), torch.zeros_like(q_next), q_next)  # no fabric in s'
+            reward = tensordict["next", "reward"].reshape(-1).float()
+            terminal = tensordict["next", "terminated"].reshape(-1).float()
+            target = reward + self.gamma * (1.0 - terminal) * q_next
+        if not inside.any():
+            loss = q_sa.sum() * 0.0
+        else:
+            loss = F.huber_loss(q_sa[inside], target[inside], delta=self.huber_delta)
+        return TensorDict(
+            {
+                "loss": loss,
+                "q_taken": q_sa.detach().mean(),
+                "target": target.mean(),
+                "used": inside.float().mean(),
+            },
+            batch_size=[],
+        )

@@ -1,0 +1,208 @@
+"""Offline training of the pixel-wise DQN on a fold dataset, with exact resume.
+
+Adam (lr 1e-4), batch 10, gamma 0.5, Huber loss (the paper); hindsight relabelling and rigid-shift
+augmentation as replay-buffer transforms; the target network copied from the online one every
+``target_update`` steps (TorchRL ``HardUpdate``; the paper does not give an interval); early stop
+once the mean loss over the last ``early_stop_window`` steps is below ``early_stop_loss`` (paper:
+0.05, reached after ~20k steps), else stop at ``steps``.
+
+Checkpoints (``<out>/checkpoint.pt``, atomically replaced every ``checkpoint_every`` steps and at
+the end) hold the online and target parameters, the optimiser, every random generator and the
+step, so a resumed run continues with exactly the losses the uninterrupted run would have had.
+Metrics go to wandb (offline unless ``WANDB_MODE`` says otherwise; disabled in tests) and to
+``<out>/losses.csv``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torchrl.objectives import HardUpdate
+from tqdm.auto import tqdm
+
+from foldrl.action_grid import ActionGrid
+from foldrl.config import config_to_dict
+from foldrl.dataset import FoldDataset
+from foldrl.models import FoldFCN
+from foldrl.objectives import FoldDQNLoss
+from foldrl.qfunction import PixelQ
+from foldrl.relabel import HindsightGoals, RandomRigidShift
+
+__all__ = ["TrainConfig", "TrainResult", "train", "build_q", "load_q"]
+
+METHODS = ("scaled", "noscale")
+
+
+@dataclass
+class TrainConfig:
+    dataset: str = ""
+    out: str = "runs/train"
+    method: str = "scaled"  # scaled (the paper's method) or noscale (the ablation)
+    steps: int = 20000
+    batch_size: int = 10
+    lr: float = 1e-4
+    gamma: float = 0.5
+    her_ratio: float = 0.5
+    target_update: int = 200
+    early_stop_loss: float = 0.05
+    early_stop_window: int = 500
+    augment_rotation_deg: float = 3.0
+    augment_shift_m: float = 0.005
+    checkpoint_every: int = 500
+    seed: int = 0
+    fast: bool = True  # channels_last + bf16 autocast on the CPU
+    threads: int = 0  # torch threads (0: leave as is)
+    progress: bool = True
+    wandb_project: str = "foldrl"
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    steps: int
+    stopped_early: bool
+    final_loss: float
+    seconds: float
+
+
+def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -> PixelQ:
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    scaled = method == "scaled"
+    return PixelQ(FoldFCN(out_channels=1 if scaled else len(grid.scales)), grid, resolution, scaled=scaled, fast=fast)
+
+
+def load_q(checkpoint: str | Path, fast: bool = True) -> PixelQ:
+    """The trained online Q of a checkpoint (its grid and resolution are stored with it)."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    meta = state["meta"]
+    q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
+    q.load_state_dict(state["q"])
+    return q
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    if not cfg.dataset:
+        raise ValueError("TrainConfig.dataset is required: the directory of a collected fold dataset")
+    if cfg.batch_size < 1 or cfg.steps < 1 or cfg.target_update < 1 or cfg.checkpoint_every < 1:
+        raise ValueError(
+            f"steps, batch_size, target_update and checkpoint_every must be >= 1, got {cfg.steps}, {cfg.batch_size}, "
+            f"{cfg.target_update}, {cfg.checkpoint_every}"
+        )
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    dataset = FoldDataset.open(cfg.dataset)
+    if len(dataset) < 2:
+        raise ValueError(f"the dataset at {cfg.dataset} holds {len(dataset)} transitions; training needs at least 2")
+    settings = dataset.metadata["settings"]
+    grid = ActionGrid(**settings["grid"])
+    resolution = int(settings["env"]["resolution"])
+    pixel_size = float(settings["env"]["workspace_size"]) / resolution
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+
+    torch.manual_seed(cfg.seed)
+    q = build_q(cfg.method, grid, resolution, fast=cfg.fast)
+    loss_module = FoldDQNLoss(q, gamma=cfg.gamma)
+    updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
+    optimiser = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
+    her = HindsightGoals(dataset.storage, ratio=cfg.her_ratio, seed=cfg.seed + 1)
+    augment = RandomRigidShift(cfg.augment_rotation_deg, cfg.augment_shift_m / pixel_size, seed=cfg.seed + 2)
+    buffer = dataset.sampler_buffer(cfg.batch_size)
+    buffer.append_transform(her)
+    buffer.append_transform(augment)
+    meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "dataset": str(cfg.dataset),
+            "dataset_settings": settings, "config": config_to_dict(cfg)}
+
+    step, recent, stopped_early = 0, deque(maxlen=cfg.early_stop_window), False
+    if ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
+            raise ValueError(f"{ckpt_path} belongs to another method or dataset; use another --out")
+        loss_module.load_state_dict(state["loss_module"])
+        optimiser.load_state_dict(state["optimiser"])
+        updater.counter = state["updater_counter"]
+        torch.set_rng_state(state["rng"]["torch"])
+        her.generator.set_state(state["rng"]["her"])
+        augment.generator.set_state(state["rng"]["augment"])
+        step, recent = state["step"], deque(state["recent"], maxlen=cfg.early_stop_window)
+        stopped_early = state.get("stopped_early", False)
+
+    def save() -> None:
+        _atomic_save(
+            {
+                "meta": meta,
+                "q": loss_module.export_q().state_dict(),
+                "loss_module": loss_module.state_dict(),
+                "optimiser": optimiser.state_dict(),
+                "updater_counter": updater.counter,
+                "rng": {"torch": torch.get_rng_state(), "her": her.generator.get_state(), "augment": augment.generator.get_state()},
+                "step": step,
+                "recent": list(recent),
+                "stopped_early": stopped_early,
+            },
+            ckpt_path,
+        )
+
+    import wandb
+
+    run = wandb.init(
+        project=cfg.wandb_project, dir=str(out), config={**config_to_dict(cfg), "dataset_settings": settings},
+        mode=os.environ.get("WANDB_MODE", "offline"), reinit="finish_previous",
+    )
+    csv_path = out / "losses.csv"
+    header = "step,loss,q_taken,target,used\n"
+    if step == 0 or not csv_path.exists():
+        csv_path.write_text(header)
+    else:  # drop rows logged after the checkpoint we resume from: they are recomputed, identically
+        rows = csv_path.read_text().splitlines(keepends=True)[1:]
+        csv_path.write_text(header + "".join(r for r in rows if r.strip() and int(r.split(",", 1)[0]) <= step))
+    losses_csv = csv_path.open("a")
+    start, done_before = time.time(), step
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"training {cfg.method}", unit="step", disable=not cfg.progress)
+    try:
+        while step < cfg.steps and not stopped_early:
+            batch = buffer.sample()
+            metrics = loss_module(batch)
+            optimiser.zero_grad()
+            metrics["loss"].backward()
+            optimiser.step()
+            updater.step()
+            step += 1
+            metrics = metrics.detach()
+            value = float(metrics["loss"])
+            recent.append(value)
+            losses_csv.write(f"{step},{value:.6g},{float(metrics['q_taken']):.6g},{float(metrics['target']):.6g},{float(metrics['used']):.3g}\n")
+            if step % 10 == 0:
+                run.log({k: float(v) for k, v in metrics.items()} | {"mean_loss": sum(recent) / len(recent)}, step=step)
+                bar.set_postfix(loss=f"{sum(recent) / len(recent):.4f}")
+            bar.update()
+            if len(recent) == cfg.early_stop_window and sum(recent) / len(recent) < cfg.early_stop_loss:
+                stopped_early = True
+            if step % cfg.checkpoint_every == 0:
+                losses_csv.flush()
+                save()
+    finally:
+        bar.close()
+        losses_csv.close()
+        save()
+        run.finish()
+    (out / "train_summary.json").write_text(
+        json.dumps({"steps": step, "stopped_early": stopped_early, "final_mean_loss": sum(recent) / max(1, len(recent)),
+                    "seconds_this_session": time.time() - start, "steps_this_session": step - done_before}, indent=2)
+    )
+    return TrainResult(out, step, stopped_early, sum(recent) / max(1, len(recent)), time.time() - start)
