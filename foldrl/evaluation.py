@@ -1,0 +1,119 @@
+"""The evaluation protocol: every goal of the library, ``trials`` trials from the standard start.
+
+Per goal: the goal image comes from its fold program on the exact flat start; each trial resets
+with ``ResetMode.FLAT_JITTERED`` (flat, centred up to the env's small random rotation/offset) and
+runs the policy for up to ``max_folds`` folds (default 5: every library goal needs at most 4),
+stopping at success (the env's calibrated measure). Recorded: successes, the IoU after every
+fold, and the frames and folds of each trial (for GIFs).
+
+Policies: anything that writes ``action`` from a fold-env tensordict -- the greedy Q policy, the
+random data-collection policy, or :class:`OracleProgramPolicy`, which replays the goal's own fold
+program (the upper bound).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from envs import FoldEnv, ResetMode
+from envs.goals import GOALS, fold_to_action, get_goal, run_program
+from envs.pictures import draw_fold_arrow, upscale
+
+__all__ = ["OracleProgramPolicy", "GoalEvaluation", "evaluate_policy", "results_table"]
+
+
+class OracleProgramPolicy(TensorDictModuleBase):
+    """Replays a goal's fold program (fold k at the k-th step after reset, then repeats the last)."""
+
+    in_keys = ["fold_count"]
+    out_keys = ["action"]
+
+    def __init__(self, env: FoldEnv, goal: str) -> None:
+        super().__init__()
+        folds = get_goal(goal).for_towel(env.towel_size)
+        self.actions = [fold_to_action(env, f) for f in folds]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = min(int(tensordict["fold_count"].reshape(-1)[0]), len(self.actions) - 1)
+        tensordict.set("action", self.actions[k].clone())
+        return tensordict
+
+
+@dataclass
+class GoalEvaluation:
+    goal: str
+    successes: list[bool] = field(default_factory=list)
+    iou: list[list[float]] = field(default_factory=list)  # per trial: IoU at the start and after each fold
+    folds_used: list[int] = field(default_factory=list)
+    frames: list[list[np.ndarray]] = field(default_factory=list)  # per trial: images with the chosen fold drawn
+
+    @property
+    def success_count(self) -> int:
+        return int(sum(self.successes))
+
+
+def evaluate_policy(
+    env: FoldEnv,
+    make_policy,
+    *,
+    goals=None,
+    trials: int = 10,
+    max_folds: int = 5,
+    seed: int = 0,
+    keep_frames: int = 1,
+    progress: bool = True,
+    label: str = "",
+) -> dict[str, GoalEvaluation]:
+    """``make_policy(goal_name)`` -> a policy module (so the oracle can know its goal)."""
+    if trials < 1 or max_folds < 1:
+        raise ValueError(f"trials and max_folds must be >= 1, got {trials!r} and {max_folds!r}")
+    env.set_seed(seed)
+    names = list(goals or GOALS)
+    results = {}
+    bar = tqdm(total=len(names) * trials, desc=f"evaluating {label}".strip(), disable=not progress)
+    for name in names:
+        goal = run_program(env, name, reset=ResetMode.FLAT).pixels
+        policy = make_policy(name)
+        ev = GoalEvaluation(name)
+        for trial in range(trials):
+            td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT_JITTERED)), "goal_pixels": torch.from_numpy(goal)}, []))
+            ious, frames, success = [float(td["iou"])], [], False
+            for k in range(max_folds):
+                td = policy(td)
+                if trial < keep_frames:
+                    row, col, angle, dist = td["action"].tolist()
+                    frames.append(draw_fold_arrow(upscale(td["pixels"].numpy()), env.camera, row, col, angle, dist))
+                td = env.step(td)["next"]
+                ious.append(float(td["iou"]))
+                if bool(td["success"]):
+                    success = True
+                    break
+            if trial < keep_frames:
+                frames.append(upscale(td["pixels"].numpy()))
+                ev.frames.append(frames)
+            ev.successes.append(success)
+            ev.iou.append(ious)
+            ev.folds_used.append(len(ious) - 1)
+            bar.update()
+        results[name] = ev
+    bar.close()
+    return results
+
+
+def results_table(methods: dict[str, dict[str, GoalEvaluation]]) -> str:
+    """Markdown table: goals as rows, methods as columns, successes out of trials (missing: n/a)."""
+    names = list(dict.fromkeys(g for res in methods.values() for g in res))
+    lines = ["| goal | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for g in names:
+        cells = []
+        for res in methods.values():
+            ev = res.get(g)
+            cells.append(f"{ev.success_count}/{len(ev.successes)}" if ev else "n/a")
+        lines.append(f"| {g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,156 @@
+"""The whole experiment: collect (or resume) the random dataset, train (or resume), evaluate, report.
+
+Evaluated under one protocol (:mod:`foldrl.evaluation`): the trained policy on the training grid,
+the scaled policy also on the finer test-time grid (16 rotations x 5 scales, no retraining), the
+random data-collection policy, and the oracle that replays each goal's program (upper bound).
+Outputs under ``out``: ``results.md`` / ``results.csv`` (goals x methods, successes out of trials),
+``iou_curves.png``, ``rollout_<goal>.gif`` and ``heatmap_<goal>.png`` for the trained policy, and
+``train/`` (checkpoint, losses) -- the dataset lives where ``collect.out`` says.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from envs import ResetMode
+from envs.goals import GOALS, run_program
+from envs.pictures import image_sheet, save_png, upscale
+from foldrl.action_grid import TEST_GRID
+from foldrl.collection import collect
+from foldrl.config import config_to_dict
+from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, evaluate_policy, results_table
+from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
+from foldrl.qfunction import PixelQ
+from foldrl.reporting import heatmap_overlay, plot_iou_curves, save_rollout_gif
+from foldrl.settings import CollectConfig
+from foldrl.training import TrainConfig, load_q, train
+
+__all__ = ["EvalConfig", "PipelineConfig", "run_pipeline", "evaluate_methods", "write_report", "PIPELINE_PRESETS"]
+
+
+@dataclass
+class EvalConfig:
+    trials: int = 10
+    max_folds: int = 5
+    goals: tuple[str, ...] = ()  # empty: every goal of the library
+    test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
+    baselines: bool = True  # random policy and program oracle under the same protocol
+    seed: int = 0
+    progress: bool = True
+
+
+@dataclass
+class PipelineConfig:
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    out: str = ""  # default runs/dqn_<method>_<backend>_<resolution>px
+
+
+PIPELINE_PRESETS = {
+    "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "eval.trials": 10},
+    "cpu": {"collect.env.resolution": 64, "train.steps": 2000, "eval.trials": 10},
+    "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
+             "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
+}
+
+
+def _greedy(q: PixelQ):
+    return lambda goal: GreedyFoldPolicy(q)
+
+
+def evaluate_methods(env, policies: dict, cfg: EvalConfig) -> dict[str, dict[str, GoalEvaluation]]:
+    goals = list(cfg.goals) or list(GOALS)
+    return {
+        name: evaluate_policy(env, make, goals=goals, trials=cfg.trials, max_folds=cfg.max_folds, seed=cfg.seed,
+                              progress=cfg.progress, label=name)
+        for name, make in policies.items()
+    }
+
+
+def write_report(methods: dict[str, dict[str, GoalEvaluation]], out: Path, header: str = "") -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    table = results_table(methods)
+    (out / "results.md").write_text((header + "\n\n" if header else "") + table + "\n")
+    with open(out / "results.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["goal", "method", "successes", "trials", "mean_folds"])
+        for method, res in methods.items():
+            for goal, ev in res.items():
+                writer.writerow([goal, method, ev.success_count, len(ev.successes), f"{np.mean(ev.folds_used):.2f}"])
+    plot_iou_curves(methods, out / "iou_curves.png")
+    return table
+
+
+def run_pipeline(cfg: PipelineConfig) -> dict:
+    start = time.time()
+    method = cfg.train.method
+    out = Path(cfg.out or f"runs/dqn_{method}_{cfg.collect.env.backend}_{cfg.collect.env.resolution}px")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
+
+    data = collect(cfg.collect)
+    train_cfg = TrainConfig(**{**config_to_dict(cfg.train), "dataset": str(data.path), "out": str(out / "train")})
+    trained = train(train_cfg)
+    q = load_q(out / "train" / "checkpoint.pt", fast=cfg.train.fast)
+
+    env = cfg.collect.env.make(seed=cfg.eval.seed, max_folds=max(cfg.eval.max_folds, 10))
+    policies = {method: _greedy(q)}
+    if q.scaled and cfg.eval.test_grid:
+        policies[f"{method} 16x5"] = _greedy(q.with_grid(TEST_GRID))
+    if cfg.eval.baselines:
+        policies["random"] = lambda goal: RandomFoldPolicy(cfg.collect.grid.make(), cfg.collect.centre_bias, seed=cfg.eval.seed)
+        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+    methods = evaluate_methods(env, policies, cfg.eval)
+    header = (
+        f"Backend `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; dataset {data.transitions} random folds "
+        f"({data.path}); {method} trained {trained.steps} steps (mean loss {trained.final_loss:.4f}"
+        f"{', early stop' if trained.stopped_early else ''}); {cfg.eval.trials} trials per goal, up to "
+        f"{cfg.eval.max_folds} folds, from flat starts with small random rotation/offset."
+    )
+    table = write_report(methods, out, header)
+
+    # pictures of the trained policy: a rollout GIF and the Q heatmap of its first fold, per goal
+    for goal, ev in methods[method].items():
+        goal_pixels = run_program(env, goal, reset=ResetMode.FLAT).pixels
+        if ev.frames:
+            save_rollout_gif(ev.frames[0], upscale(goal_pixels), out / f"rollout_{goal}.gif")
+        td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT)), "goal_pixels": torch.from_numpy(goal_pixels)}, []))
+        td = GreedyFoldPolicy(q, keep_heatmaps=True)(td)
+        overlay = heatmap_overlay(td["pixels"].numpy(), td["q_heatmap"].numpy())
+        titles = ["start", f"Q: rotation {int(td['rotation_index'])}, scale {int(td['scale_index'])}", "goal"]
+        save_png(out / f"heatmap_{goal}.png", image_sheet([td["pixels"].numpy(), overlay, goal_pixels], titles, columns=3))
+    seconds = time.time() - start
+    summary = {"out": str(out), "dataset": str(data.path), "train_steps": trained.steps, "seconds": seconds,
+               "results": {m: {g: ev.success_count for g, ev in res.items()} for m, res in methods.items()}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(header + "\n\n" + table + f"\n\nwrote {out} in {seconds:.0f} s")
+    return summary
+
+
+def pipeline_main(argv=None, method: str = "scaled") -> int:
+    """Command-line entry of the dqn recipes: ``--key=value`` settings, presets, clear errors."""
+    import sys
+
+    from foldrl.config import ConfigError, apply_overrides, parse_config
+    from foldrl.dataset import DatasetSettingsError
+
+    try:
+        base = apply_overrides(PipelineConfig(), {"train.method": method})
+        cfg = parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py")
+        run_pipeline(cfg)
+    except (ConfigError, DatasetSettingsError, FileExistsError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted: the dataset and the last checkpoint are saved; run the same command to resume", file=sys.stderr)
+        return 130
+    return 0

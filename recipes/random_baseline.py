@@ -1,0 +1,45 @@
+"""The random data-collection policy (and the program oracle) under the evaluation protocol.
+
+    python recipes/random_baseline.py --env.resolution=64
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from foldrl.config import ConfigError, parse_config
+from foldrl.evaluation import OracleProgramPolicy
+from foldrl.pipeline import EvalConfig, evaluate_methods, write_report
+from foldrl.policies import RandomFoldPolicy
+from foldrl.settings import EnvConfig, GridConfig
+
+
+@dataclass
+class RandomBaselineConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    centre_bias: float = 4.0
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    out: str = "runs/random_baseline"
+
+
+def main(argv=None) -> int:
+    try:
+        cfg = parse_config(RandomBaselineConfig(), argv, prog="recipes/random_baseline.py")
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    env = cfg.env.make(seed=cfg.eval.seed, max_folds=max(10, cfg.eval.max_folds))
+    policies = {"random": lambda goal: RandomFoldPolicy(cfg.grid.make(), cfg.centre_bias, seed=cfg.eval.seed)}
+    if cfg.eval.baselines:
+        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+    methods = evaluate_methods(env, policies, cfg.eval)
+    header = f"Random policy on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
+    print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,76 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import imageio.v2 as imageio
+import pytest
+
+from envs import make_env
+from foldrl.evaluation import OracleProgramPolicy, evaluate_policy, results_table
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, WANDB_MODE="disabled", PYTHONUNBUFFERED="1")
+QUIET = ["--collect.progress=false", "--train.progress=false", "--eval.progress=false"]
+
+
+def _run(args, timeout=600):
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def test_oracle_reaches_every_goal_under_the_protocol():
+    env = make_env("ideal", resolution=64, seed=0)
+    res = evaluate_policy(env, lambda goal: OracleProgramPolicy(env, goal), trials=10, progress=False)
+    table = results_table({"oracle": res})
+    print("\n" + table)
+    for goal, ev in res.items():
+        assert ev.success_count >= 9, (goal, ev.successes)
+        assert ev.iou[0][-1] > ev.iou[0][0] or ev.iou[0][0] > 0.9
+
+
+def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
+    out, data = tmp_path / "run", tmp_path / "data"
+    args = ["recipes/dqn_scaled.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}", *QUIET]
+    first = _run(args)
+    assert first.returncode == 0, first.stdout + first.stderr
+    table = (out / "results.md").read_text()
+    for column in ("scaled", "scaled 16x5", "random", "oracle"):
+        assert f" {column} |" in table
+    assert "| triangle |" in table and "| small_inward |" in table
+    assert cv2.imread(str(out / "iou_curves.png")) is not None
+    assert cv2.imread(str(out / "heatmap_triangle.png")) is not None
+    assert len(imageio.mimread(out / "rollout_triangle.gif")) >= 2
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "random", "oracle"}
+    losses = (out / "train" / "losses.csv").read_text()
+    # the same command again: dataset complete, training done -> nothing is recollected or retrained
+    again = _run(args)
+    assert again.returncode == 0, again.stderr
+    assert (out / "train" / "losses.csv").read_text() == losses
+    assert json.loads((out / "summary.json").read_text())["train_steps"] == 20
+    # evaluate the checkpoint on another grid; the no-scale ablation refuses untrained distances
+    ev = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
+               "--grid.rotations=16", "--eval.trials=1", "--eval.max_folds=1", "--eval.goals=triangle",
+               "--eval.baselines=false", f"--out={tmp_path / 'ev'}", "--eval.progress=false"])
+    assert ev.returncode == 0, ev.stderr
+    assert "scaled 16x3" in (tmp_path / "ev" / "results.md").read_text()
+
+
+def test_noscale_pipeline_and_its_grid_limit(tmp_path):
+    out, data = tmp_path / "run", tmp_path / "data"
+    res = _run(["recipes/dqn_noscale.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}",
+                "--eval.baselines=false", *QUIET])
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert " noscale |" in (out / "results.md").read_text() and "16x5" not in (out / "results.md").read_text()
+    bad = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
+                "--grid.scales=2,1.5,1,0.667,0.5", "--eval.trials=1"])
+    assert bad.returncode == 2 and "cannot be evaluated at" in bad.stderr
+
+
+def test_recipes_name_bad_settings():
+    res = _run(["recipes/dqn_scaled.py", "--train.stepz=3"])
+    assert res.returncode == 2 and "unknown config key --train.stepz" in res.stderr
+    res = _run(["recipes/evaluate.py", "--env.resolution=64"])
+    assert res.returncode == 2 and "--checkpoint=PATH is required" in res.stderr
