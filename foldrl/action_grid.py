@@ -91,34 +91,29 @@ class GridGeometry:
         return [self.canvas(j) for j in range(len(self.grid.scales))]
 
     # ---- pixel mappings (vectorised over tensors)
+    def _bin_params(self, rot, scale):
+        """cos, sin, beta and the canvas centre of each (rot, scale), plus the original centre."""
+        rot, scale = torch.as_tensor(rot), torch.as_tensor(scale)
+        cos, sin = _rot(self.grid.angles[rot])
+        beta = torch.tensor([self.beta(j) for j in range(len(self.grid.scales))], dtype=torch.float64)[scale]
+        centre_t = (torch.tensor(self.canvas_sizes, dtype=torch.float64)[scale] - 1) / 2.0
+        return cos, sin, beta, centre_t, (self.resolution - 1) / 2.0
+
     def to_transformed(self, row, col, rot, scale):
         """Original fractional pixel -> fractional pixel in the canvas of bin (rot, scale)."""
         row, col = torch.as_tensor(row, dtype=torch.float64), torch.as_tensor(col, dtype=torch.float64)
-        rot, scale = torch.as_tensor(rot), torch.as_tensor(scale)
-        angle = self.grid.angles[rot]
-        beta = torch.tensor([self.beta(j) for j in range(len(self.grid.scales))], dtype=torch.float64)[scale]
-        size = torch.tensor(self.canvas_sizes, dtype=torch.float64)[scale]
-        c = (self.resolution - 1) / 2.0
-        cj = (size - 1) / 2.0
-        dx, dy = col - c, -(row - c)
-        cos, sin = _rot(angle)
-        # rotate by -angle, scale by beta
-        tx = beta * (cos * dx + sin * dy)
+        cos, sin, beta, cj, c = self._bin_params(rot, scale)
+        dx, dy = col - c, -(row - c)  # y up
+        tx = beta * (cos * dx + sin * dy)  # rotate by -angle, scale by beta
         ty = beta * (-sin * dx + cos * dy)
         return cj - ty, cj + tx
 
     def from_transformed(self, row_t, col_t, rot, scale):
         """Fractional pixel in the canvas of bin (rot, scale) -> original fractional pixel."""
         row_t, col_t = torch.as_tensor(row_t, dtype=torch.float64), torch.as_tensor(col_t, dtype=torch.float64)
-        rot, scale = torch.as_tensor(rot), torch.as_tensor(scale)
-        angle = self.grid.angles[rot]
-        beta = torch.tensor([self.beta(j) for j in range(len(self.grid.scales))], dtype=torch.float64)[scale]
-        size = torch.tensor(self.canvas_sizes, dtype=torch.float64)[scale]
-        c = (self.resolution - 1) / 2.0
-        cj = (size - 1) / 2.0
+        cos, sin, beta, cj, c = self._bin_params(rot, scale)
         tx, ty = (col_t - cj) / beta, -(row_t - cj) / beta
-        cos, sin = _rot(angle)
-        dx = cos * tx - sin * ty
+        dx = cos * tx - sin * ty  # rotate back by +angle
         dy = sin * tx + cos * ty
         return c - dy, c + dx
 

@@ -33,7 +33,10 @@ from foldrl.reporting import heatmap_overlay, plot_iou_curves, save_rollout_gif
 from foldrl.settings import CollectConfig
 from foldrl.training import TrainConfig, load_q, train
 
-__all__ = ["EvalConfig", "PipelineConfig", "run_pipeline", "evaluate_methods", "write_report", "PIPELINE_PRESETS"]
+__all__ = [
+    "EvalConfig", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "eval_env", "evaluate_methods",
+    "run_pipeline", "write_report",
+]
 
 
 @dataclass
@@ -65,6 +68,21 @@ PIPELINE_PRESETS = {
 
 def _greedy(q: PixelQ):
     return lambda goal: GreedyFoldPolicy(q)
+
+
+def eval_env(env_cfg, eval_cfg: EvalConfig):
+    """The env of the protocol (the trial loop, not the env, bounds the folds)."""
+    return env_cfg.make(seed=eval_cfg.seed, max_folds=max(10, eval_cfg.max_folds))
+
+
+def baseline_policies(env, grid, centre_bias: float, seed: int, random: bool = True, oracle: bool = True) -> dict:
+    """The random data-collection policy and the program oracle, as policy factories per goal."""
+    policies = {}
+    if random:
+        policies["random"] = lambda goal: RandomFoldPolicy(grid, centre_bias, seed=seed)
+    if oracle:
+        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+    return policies
 
 
 def evaluate_methods(env, policies: dict, cfg: EvalConfig) -> dict[str, dict[str, GoalEvaluation]]:
@@ -102,13 +120,12 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
     trained = train(train_cfg)
     q = load_q(out / "train" / "checkpoint.pt", fast=cfg.train.fast)
 
-    env = cfg.collect.env.make(seed=cfg.eval.seed, max_folds=max(cfg.eval.max_folds, 10))
+    env = eval_env(cfg.collect.env, cfg.eval)
     policies = {method: _greedy(q)}
     if q.scaled and cfg.eval.test_grid:
         policies[f"{method} 16x5"] = _greedy(q.with_grid(TEST_GRID))
     if cfg.eval.baselines:
-        policies["random"] = lambda goal: RandomFoldPolicy(cfg.collect.grid.make(), cfg.collect.centre_bias, seed=cfg.eval.seed)
-        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+        policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed)
     methods = evaluate_methods(env, policies, cfg.eval)
     header = (
         f"Backend `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; dataset {data.transitions} random folds "

@@ -12,9 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from foldrl.config import ConfigError, parse_config
-from foldrl.evaluation import OracleProgramPolicy
-from foldrl.pipeline import EvalConfig, evaluate_methods, write_report
-from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
+from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
+from foldrl.policies import GreedyFoldPolicy
 from foldrl.settings import EnvConfig, GridConfig
 from foldrl.training import load_q
 
@@ -24,6 +23,7 @@ class EvaluateConfig:
     checkpoint: str = ""
     env: EnvConfig = field(default_factory=EnvConfig)  # resolution must match the checkpoint's
     grid: GridConfig = field(default_factory=GridConfig)  # the grid to act on (test-time bins)
+    centre_bias: float = 4.0  # of the random baseline
     eval: EvalConfig = field(default_factory=EvalConfig)
     out: str = "runs/evaluate"
 
@@ -41,12 +41,11 @@ def main(argv=None) -> int:
     except (ConfigError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    env = cfg.env.make(seed=cfg.eval.seed, max_folds=max(10, cfg.eval.max_folds))
+    env = eval_env(cfg.env, cfg.eval)
     name = f"{'scaled' if q.scaled else 'noscale'} {cfg.grid.rotations}x{len(cfg.grid.scales)}"
     policies = {name: lambda goal: GreedyFoldPolicy(q)}
     if cfg.eval.baselines:
-        policies["random"] = lambda goal: RandomFoldPolicy(cfg.grid.make(), seed=cfg.eval.seed)
-        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+        policies |= baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed)
     methods = evaluate_methods(env, policies, cfg.eval)
     header = f"Checkpoint `{cfg.checkpoint}` on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
     print(header + "\n\n" + write_report(methods, Path(cfg.out), header))

@@ -10,9 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from foldrl.config import ConfigError, parse_config
-from foldrl.evaluation import OracleProgramPolicy
-from foldrl.pipeline import EvalConfig, evaluate_methods, write_report
-from foldrl.policies import RandomFoldPolicy
+from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
 from foldrl.settings import EnvConfig, GridConfig
 
 
@@ -31,10 +29,8 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    env = cfg.env.make(seed=cfg.eval.seed, max_folds=max(10, cfg.eval.max_folds))
-    policies = {"random": lambda goal: RandomFoldPolicy(cfg.grid.make(), cfg.centre_bias, seed=cfg.eval.seed)}
-    if cfg.eval.baselines:
-        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+    env = eval_env(cfg.env, cfg.eval)
+    policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, oracle=cfg.eval.baselines)
     methods = evaluate_methods(env, policies, cfg.eval)
     header = f"Random policy on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
     print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
