@@ -2,10 +2,12 @@
 
 Evaluated under one protocol (:mod:`foldrl.evaluation`): the trained policy on the training grid,
 the scaled policy also on the finer test-time grid (16 rotations x 5 scales, no retraining), the
+other method trained on the same dataset (the no-scale ablation beside the scaled method), the
 random data-collection policy, and the oracle that replays each goal's program (upper bound).
 Outputs under ``out``: ``results.md`` / ``results.csv`` (goals x methods, successes out of trials),
 ``iou_curves.png``, ``rollout_<goal>.gif`` and ``heatmap_<goal>.png`` for the trained policy, and
-``train/`` (checkpoint, losses) -- the dataset lives where ``collect.out`` says.
+``train/`` (checkpoint, losses; ``train_<other>/`` for the ablation trained on the same dataset when
+``eval.ablation``) -- the dataset lives where ``collect.out`` says.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ class EvalConfig:
     goals: tuple[str, ...] = ()  # empty: every goal of the library
     test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
     baselines: bool = True  # random policy and program oracle under the same protocol
+    ablation: bool = True  # also train the other method (no-scale beside scaled) on the same dataset
     seed: int = 0
     progress: bool = True
 
@@ -119,21 +122,30 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
 
     data = collect(cfg.collect)
-    train_cfg = TrainConfig(**{**config_to_dict(cfg.train), "dataset": str(data.path), "out": str(out / "train")})
-    trained = train(train_cfg)
-    q = load_q(out / "train" / "checkpoint.pt", fast=cfg.train.fast)
+
+    def train_method(name: str, folder: str):
+        train_cfg = TrainConfig(**{**config_to_dict(cfg.train), "method": name, "dataset": str(data.path), "out": str(out / folder)})
+        return train(train_cfg), load_q(out / folder / "checkpoint.pt", fast=cfg.train.fast)
+
+    trained, q = train_method(method, "train")
 
     env = eval_env(cfg.collect.env, cfg.eval)
     policies = {method: _greedy(q)}
     if q.scaled and cfg.eval.test_grid:
         policies[f"{method} 16x5"] = _greedy(q.with_grid(TEST_GRID))
+    other = "noscale" if method == "scaled" else "scaled"
+    if cfg.eval.ablation:
+        trained_other, q_other = train_method(other, f"train_{other}")
+        policies[other] = _greedy(q_other)
     if cfg.eval.baselines:
         policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed)
     methods = evaluate_methods(env, policies, cfg.eval)
     header = (
         f"Backend `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; dataset {data.transitions} random folds "
         f"({data.path}); {method} trained {trained.steps} steps (mean loss {trained.final_loss:.4f}"
-        f"{', early stop' if trained.stopped_early else ''}); {cfg.eval.trials} trials per goal, up to "
+        f"{', early stop' if trained.stopped_early else ''})"
+        + (f", {other} {trained_other.steps} steps (mean loss {trained_other.final_loss:.4f})" if cfg.eval.ablation else "")
+        + f"; {cfg.eval.trials} trials per goal, up to "
         f"{cfg.eval.max_folds} folds, from flat starts with small random rotation/offset."
     )
     table = write_report(methods, out, header)

@@ -29,6 +29,7 @@ def test_scaled_policy_beats_random_on_single_fold_goals(tmp_path):
             "--eval.trials=10",
             f"--eval.goals={','.join(SINGLE_FOLD_GOALS)}",
             "--eval.test_grid=false",
+            "--eval.ablation=false",
             "--collect.progress=false",
             "--train.progress=false",
             "--eval.progress=false",

@@ -36,14 +36,15 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     first = _run(args)
     assert first.returncode == 0, first.stdout + first.stderr
     table = (out / "results.md").read_text()
-    for column in ("scaled", "scaled 16x5", "random", "oracle"):
+    for column in ("scaled", "scaled 16x5", "noscale", "random", "oracle"):
         assert f" {column} |" in table
     assert "| triangle |" in table and "| small_inward |" in table
     assert cv2.imread(str(out / "iou_curves.png")) is not None
     assert cv2.imread(str(out / "heatmap_triangle.png")) is not None
     assert len(imageio.mimread(out / "rollout_triangle.gif")) >= 2
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "random", "oracle"}
+    assert summary["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "noscale", "random", "oracle"}
+    assert (out / "train_noscale" / "checkpoint.pt").exists()  # the ablation, trained on the same dataset
     losses = (out / "train" / "losses.csv").read_text()
     # the same command again: dataset complete, training done -> nothing is recollected or retrained
     again = _run(args)
@@ -61,7 +62,7 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
 def test_noscale_pipeline_and_its_grid_limit(tmp_path):
     out, data = tmp_path / "run", tmp_path / "data"
     res = _run(["recipes/dqn_noscale.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}",
-                "--eval.baselines=false", *QUIET])
+                "--eval.baselines=false", "--eval.ablation=false", *QUIET])
     assert res.returncode == 0, res.stdout + res.stderr
     assert " noscale |" in (out / "results.md").read_text() and "16x5" not in (out / "results.md").read_text()
     bad = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
