@@ -64,9 +64,9 @@ class PipelineConfig:
 PIPELINE_PRESETS = {
     "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "train.early_stop_loss": 0.05,
               "eval.trials": 10},
-    # a fixed budget of 2000 steps: on the analytic env the paper's early stop (mean loss < 0.05) fires after
+    # a fixed budget of 1500 steps: on the analytic env the paper's early stop (mean loss < 0.05) fires after
     # ~560 steps, before the policy has learned most goals (measured: 1 goal at 557 steps, 5 at 2000)
-    "cpu": {"collect.env.resolution": 64, "train.steps": 2000, "train.early_stop_loss": 0.0, "eval.trials": 10},
+    "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
 }

@@ -131,7 +131,7 @@ class PixelQ(nn.Module):
         else:
             out = self._run(self.geometry.warp(xs, rot, 0))
             ok = self.geometry.warp(ms, rot, 0, "nearest", "zeros")[:, 0] > 0.5
-            size = self.geometry.resolution
+            size = self.geometry.canvas(0)
             for j in range(len(self.grid.scales)):
                 q_maps.append(out[:, j].reshape(b, n_rot, size, size))
                 valid.append(ok.reshape(b, n_rot, size, size))

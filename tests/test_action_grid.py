@@ -49,9 +49,12 @@ def test_logged_actions_round_trip_exactly_through_bins(res):
     back = geo.action_of(rot, scale, rt, ct)
     # half a canvas pixel of scale 0.5 is one original pixel (per axis)
     assert (back[:, :2] - action[:, :2]).abs().max() <= 1.0 + 1e-5
-    # a pick in the image corner falls off the canvas rotated by 45 deg
-    corner = torch.tensor([[1.0, 1.0, math.pi / 4, 0.13]])
-    assert not geo.bins_of(corner)[4].item()
+    # every original pixel, corners included, lands on the canvas at every rotation and scale
+    corners = torch.tensor([[0.0, 0.0], [0.0, res - 1.0], [res - 1.0, 0.0], [res - 1.0, res - 1.0]])
+    for rot in range(8):
+        for d in TRAIN_GRID.distances.tolist():
+            acts = torch.cat([corners, torch.full((4, 1), rot * math.pi / 4), torch.full((4, 1), d)], 1)
+            assert geo.bins_of(acts)[4].all()
 
 
 def test_off_grid_action_is_an_error_naming_it():
@@ -101,8 +104,8 @@ def test_unwarp_inverts_warp_where_covered():
         assert err < 0.03, (scale, err)
 
 
-def test_noscale_geometry_keeps_the_canvas():
+def test_noscale_geometry_rotates_without_scaling():
     geo = GridGeometry(ActionGrid(), 64, scaled=False)
-    assert geo.canvas_sizes == [64, 64, 64]
+    assert geo.canvas_sizes == [91, 91, 91]
     rt, ct = geo.to_transformed(torch.tensor([10.0]), torch.tensor([20.0]), torch.tensor([0]), torch.tensor([2]))
-    assert (float(rt), float(ct)) == pytest.approx((10.0, 20.0))
+    assert (float(rt), float(ct)) == pytest.approx((10.0 + 13.5, 20.0 + 13.5))  # same scale, centred on the larger canvas
