@@ -257,7 +257,7 @@ class FoldEnv(EnvBase, abc.ABC):
             self._fabric_reset(mode)
         self.set_goal(goal)
         self._fold_count = 0
-        td, success = self._observation(FoldStatus.OK)
+        td, _ = self._observation(FoldStatus.OK)
         td.set("done", torch.tensor([False]))
         td.set("terminated", torch.tensor([False]))
         td.set("truncated", torch.tensor([False]))
