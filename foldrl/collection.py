@@ -20,6 +20,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv
 from tqdm.auto import tqdm
 
+from envs.camera import CameraModel
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.dataset import FoldDataset
 from foldrl.policies import RandomFoldPolicy
@@ -85,7 +86,8 @@ def collect(cfg: CollectConfig) -> CollectResult:
             env.close()
         dataset.end_session()
     if cfg.sheet_transitions:
-        save_transition_sheet(dataset, dataset.path / "transitions.png", cfg.sheet_transitions, cfg.env.make().camera)
+        camera = CameraModel(resolution=cfg.env.resolution, workspace_size=cfg.env.workspace_size)
+        save_transition_sheet(dataset, dataset.path / "transitions.png", cfg.sheet_transitions, camera)
     return CollectResult(dataset.path, len(dataset), len(dataset) - done_before, time.time() - start, dataset.complete)
 
 
