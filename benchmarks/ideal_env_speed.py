@@ -9,9 +9,8 @@ import time
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
-from envs import ResetMode, make_env
+from envs import ResetMode, make_env, reset_request
 from envs.goals import run_program
 from foldrl.policies import RandomFoldPolicy
 
@@ -20,11 +19,11 @@ def per_fold_ms(resolution: int, folds: int = 100, with_goal: bool = False) -> f
     env = make_env("ideal", resolution=resolution, seed=0, max_folds=10**6)
     policy = RandomFoldPolicy(seed=0)
     goal = run_program(env, "triangle").pixels if with_goal else np.zeros((resolution, resolution, 3), np.uint8)
-    td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT)), "goal_pixels": torch.from_numpy(goal)}, []))
+    td = env.reset(reset_request(ResetMode.FLAT, goal))
     times = []
     for i in range(folds):
         if i % 5 == 0:
-            td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.SOFT)), "goal_pixels": torch.from_numpy(goal)}, []))
+            td = env.reset(reset_request(ResetMode.SOFT, goal))
         td = policy(td)
         t = time.perf_counter()
         td = env.step(td)["next"]

@@ -6,7 +6,7 @@ This package never imports ``foldrl``.
 
 from __future__ import annotations
 
-from envs.base import ACTION_FIELDS, FoldEnv, FoldStatus, ResetMode, fold_action
+from envs.base import ACTION_FIELDS, FoldEnv, FoldStatus, ResetMode, fold_action, reset_request
 from envs.camera import CameraModel
 from envs.success import SuccessMeasure
 
@@ -20,6 +20,7 @@ __all__ = [
     "SuccessMeasure",
     "fold_action",
     "make_env",
+    "reset_request",
 ]
 
 

@@ -48,7 +48,7 @@ from envs.appearance import FabricColour
 from envs.camera import CameraModel
 from envs.success import GoalTemplate, SuccessMeasure
 
-__all__ = ["FoldEnv", "FoldStatus", "ResetMode", "fold_action", "MAX_FOLD_DISTANCE", "ACTION_FIELDS"]
+__all__ = ["FoldEnv", "FoldStatus", "ResetMode", "fold_action", "reset_request", "MAX_FOLD_DISTANCE", "ACTION_FIELDS"]
 
 ACTION_FIELDS = ("row", "col", "angle", "distance")
 MAX_FOLD_DISTANCE = 0.5  # metres; longer than any fold inside a 0.33 m workspace
@@ -93,6 +93,14 @@ class ResetMode(enum.IntEnum):
 def fold_action(row: float, col: float, angle: float, distance: float) -> torch.Tensor:
     """Action tensor for one fold; the angle is wrapped into ``[0, 2*pi)``."""
     return torch.tensor([row, col, float(angle) % (2 * math.pi), distance], dtype=torch.float32)
+
+
+def reset_request(mode: ResetMode | str | int, goal_pixels=None) -> TensorDict:
+    """The tensordict to pass to ``env.reset``: a reset mode and, optionally, the episode's goal image."""
+    td = TensorDict({"reset_mode": torch.tensor(int(ResetMode.parse(mode)))}, batch_size=[])
+    if goal_pixels is not None:
+        td.set("goal_pixels", torch.as_tensor(goal_pixels))
+    return td
 
 
 class FoldEnv(EnvBase, abc.ABC):

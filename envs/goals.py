@@ -30,9 +30,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
-from envs.base import FoldEnv, FoldStatus, ResetMode, fold_action
+from envs.base import FoldEnv, FoldStatus, ResetMode, fold_action, reset_request
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 
 __all__ = [
@@ -166,10 +165,7 @@ def run_program(
     ``goal_pixels`` sets the episode's goal, so the steps report success against it.
     """
     program = get_goal(program) if isinstance(program, str) else program
-    reset_td = {"reset_mode": torch.tensor(int(ResetMode.parse(reset)))}
-    if goal_pixels is not None:
-        reset_td["goal_pixels"] = torch.as_tensor(goal_pixels)
-    td = env.reset(TensorDict(reset_td, batch_size=[]))
+    td = env.reset(reset_request(reset, goal_pixels))
     result = GoalResult(program, td["pixels"].numpy(), td["fabric_mask"].numpy(), {}, [td["pixels"].numpy()])
     for fold in program.for_towel(env.towel_size):
         td["action"] = fold_to_action(env, fold)

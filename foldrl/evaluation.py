@@ -16,12 +16,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
-from envs import FoldEnv, ResetMode
+from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, fold_to_action, get_goal, run_program
 from envs.pictures import draw_fold_arrow, upscale
 
@@ -48,6 +47,7 @@ class OracleProgramPolicy(TensorDictModuleBase):
 @dataclass
 class GoalEvaluation:
     goal: str
+    goal_pixels: np.ndarray  # the goal image, from the program on the exact flat start
     successes: list[bool] = field(default_factory=list)
     iou: list[list[float]] = field(default_factory=list)  # per trial: IoU at the start and after each fold
     folds_used: list[int] = field(default_factory=list)
@@ -80,9 +80,9 @@ def evaluate_policy(
     for name in names:
         goal = run_program(env, name, reset=ResetMode.FLAT).pixels
         policy = make_policy(name)
-        ev = GoalEvaluation(name)
+        ev = GoalEvaluation(name, goal)
         for trial in range(trials):
-            td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT_JITTERED)), "goal_pixels": torch.from_numpy(goal)}, []))
+            td = env.reset(reset_request(ResetMode.FLAT_JITTERED, goal))
             ious, frames, success = [float(td["iou"])], [], False
             for k in range(max_folds):
                 td = policy(td)

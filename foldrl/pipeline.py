@@ -19,11 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
-from tensordict import TensorDict
 
-from envs import ResetMode
-from envs.goals import GOALS, run_program
+from envs import ResetMode, reset_request
+from envs.goals import GOALS
 from envs.pictures import image_sheet, save_png, upscale
 from foldrl.action_grid import TEST_GRID
 from foldrl.collection import collect
@@ -152,10 +150,10 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
 
     # pictures of the trained policy: a rollout GIF and the Q heatmap of its first fold, per goal
     for goal, ev in methods[method].items():
-        goal_pixels = run_program(env, goal, reset=ResetMode.FLAT).pixels
+        goal_pixels = ev.goal_pixels
         if ev.frames:
             save_rollout_gif(ev.frames[0], upscale(goal_pixels), out / f"rollout_{goal}.gif")
-        td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT)), "goal_pixels": torch.from_numpy(goal_pixels)}, []))
+        td = env.reset(reset_request(ResetMode.FLAT, goal_pixels))
         td = GreedyFoldPolicy(q, keep_heatmaps=True)(td)
         overlay = heatmap_overlay(td["pixels"].numpy(), td["q_heatmap"].numpy())
         titles = ["start", f"Q: rotation {int(td['rotation_index'])}, scale {int(td['scale_index'])}", "goal"]

@@ -25,11 +25,9 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import torch
-from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from envs import FoldEnv, ResetMode
+from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, run_program
 from foldrl.policies import RandomFoldPolicy
 
@@ -114,10 +112,6 @@ class CalibrationReport:
         return d
 
 
-def _goal_reset(goal: np.ndarray, mode: ResetMode) -> TensorDict:
-    return TensorDict({"reset_mode": torch.tensor(int(mode)), "goal_pixels": torch.from_numpy(goal)}, batch_size=[])
-
-
 def calibrate_success(
     env: FoldEnv, *, trials: int = 20, random_folds: int = 5, seed: int = 0, goals=None, progress: bool = True
 ) -> CalibrationReport:
@@ -144,7 +138,7 @@ def calibrate_success(
             mismatch.append(float(final["goal_mismatch"]))
             successes += bool(final["success"])
             bar.update()
-        start = float(env.reset(_goal_reset(goal, ResetMode.FLAT_JITTERED))["goal_mismatch"])
+        start = float(env.reset(reset_request(ResetMode.FLAT_JITTERED, goal))["goal_mismatch"])
         others = []
         for other in names:
             if other != name:
@@ -153,7 +147,7 @@ def calibrate_success(
             bar.update()
         random_successes, random_min = 0, math.inf
         for _ in range(trials):
-            td = env.reset(_goal_reset(goal, ResetMode.FLAT_JITTERED))
+            td = env.reset(reset_request(ResetMode.FLAT_JITTERED, goal))
             rollout = env.rollout(random_folds, policy, tensordict=td, auto_reset=False, break_when_any_done=True)
             random_successes += bool(rollout["next", "success"].any())
             random_min = min(random_min, float(rollout["next", "goal_mismatch"].min()))

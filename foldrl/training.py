@@ -15,7 +15,6 @@ Metrics go to wandb (offline unless ``WANDB_MODE`` says otherwise; disabled in t
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import time

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import cv2
 import imageio.v2 as imageio
-import pytest
 
 from envs import make_env
 from foldrl.evaluation import OracleProgramPolicy, evaluate_policy, results_table

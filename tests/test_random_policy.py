@@ -4,7 +4,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs import ResetMode
 from foldrl.action_grid import ActionGrid
 from foldrl.policies import RandomFoldPolicy
 
