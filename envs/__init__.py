@@ -30,7 +30,13 @@ def _ideal():
     return IdealFoldEnv
 
 
-BACKENDS = {"ideal": _ideal}
+def _sapien():
+    from envs.sapien_cloth import SapienClothFoldEnv
+
+    return SapienClothFoldEnv
+
+
+BACKENDS = {"ideal": _ideal, "sapien": _sapien}
 
 
 def make_env(backend: str = "ideal", **kwargs) -> FoldEnv:

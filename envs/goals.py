@@ -5,8 +5,14 @@ A fold program is a sequence of folds in workspace coordinates (metres, conventi
 that backend's goal image and goal state (``run_program``). Programs are written for the paper's
 30 cm towel and scale with the env's ``towel_size``.
 
-Paper goals (Lee et al. 2020, Fig. 3), all reachable with the training bins (angles in multiples
-of 45 deg, distances 6.5 / 13 / 26 cm):
+Every fold picks an edge or a corner of the towel (the outermost layer there), which is how a robot
+makes a clean fold: the picked edge travels over the crease, the bisector of pick and place. An
+interior pick with half the distance has the same crease, and on the analytic model the same
+result, so each goal is also reachable with the training bins (angles in multiples of 45 deg,
+distances 6.5 / 13 / 26 cm); a pinched interior point on real cloth leaves the part beyond the pick
+hanging under the gripper instead.
+
+Paper goals (Lee et al. 2020, Fig. 3):
 
 * ``small_inward``: the bottom-right corner folded a little inward (6.5 cm along the diagonal).
 * ``double_inward``: two opposite corners (bottom-right, top-left) folded inward 13 cm each.
@@ -60,6 +66,13 @@ class Fold:
     angle: float
     distance: float
 
+    def with_distance(self, distance: float) -> "Fold":
+        """The fold with the same crease (bisector of pick and place) and another distance: the pick
+        moves along the fold direction by half the difference."""
+        shift = 0.5 * (self.distance - distance)
+        c, s = math.cos(self.angle), math.sin(self.angle)
+        return Fold((self.pick[0] + shift * c, self.pick[1] + shift * s), self.angle, distance)
+
     def scaled(self, factor: float) -> "Fold":
         return Fold((self.pick[0] * factor, self.pick[1] * factor), self.angle, self.distance * factor)
 
@@ -85,34 +98,47 @@ def _corner_in(sx: int, sy: int, inset_along_diagonal: float, distance: float) -
     return Fold(pick, math.atan2(-sy, -sx) % (2 * math.pi), distance)
 
 
+EDGE_INSET = 0.014  # m: picks lie this far inside the towel's edge (corners: along the diagonal)
+_HALF_DIAGONAL = 0.15 * math.sqrt(2)
+
+
+def _corner_crease(sx: int, sy: int, crease_from_tip: float) -> Fold:
+    """Fold the corner ``(sx, sy)`` (signs) toward the centre, the crease ``crease_from_tip`` metres
+    from the tip along the diagonal, picked at the corner."""
+    return _corner_in(sx, sy, EDGE_INSET, 2.0 * (crease_from_tip - EDGE_INSET))
+
+
+_EDGE = 0.15 - EDGE_INSET
+
 _PROGRAMS = [
     FoldProgram(
-        "small_inward", "a) small inward", (_corner_in(1, -1, 0.014, 0.065),),
+        "small_inward", "a) small inward", (_corner_in(1, -1, EDGE_INSET, 0.065),),
         "bottom-right corner folded 6.5 cm toward the centre",
     ),
     FoldProgram(
-        "double_inward", "b) double inward", (_corner_in(1, -1, 0.014, 0.13), _corner_in(-1, 1, 0.014, 0.13)),
+        "double_inward", "b) double inward", (_corner_in(1, -1, EDGE_INSET, 0.13), _corner_in(-1, 1, EDGE_INSET, 0.13)),
         "bottom-right and top-left corners folded 13 cm toward the centre",
     ),
     FoldProgram(
         "four_corners_inward", "c) four corners inward",
-        # pick 4.1 cm in from each tip: the crease then lies at half the half-diagonal and the tip lands at
-        # the centre; 3 mm less inset keeps each crease clear of the flaps already folded.
-        tuple(_corner_in(sx, sy, 0.15 * math.sqrt(2) / 2 - 0.065 - 0.003, 0.13) for sx, sy in ((1, -1), (-1, 1), (1, 1), (-1, -1))),
-        "each corner folded 13 cm toward the centre so the four tips (nearly) meet there",
+        # creases at half the half-diagonal, so the tips land at the centre; 3 mm short of that keeps each
+        # crease clear of the flaps already folded.
+        tuple(_corner_crease(sx, sy, _HALF_DIAGONAL / 2 - 0.003) for sx, sy in ((1, -1), (-1, 1), (1, 1), (-1, -1))),
+        "each corner folded toward the centre so the four tips (nearly) meet there",
     ),
     FoldProgram(
-        "triangle", "d) triangle", (Fold((0.13 * _D, -0.13 * _D), 0.75 * math.pi, 0.26),),
+        "triangle", "d) triangle", (_corner_crease(1, -1, _HALF_DIAGONAL),),
         "folded along the diagonal: bottom-right half over the top-left half",
     ),
     FoldProgram(
-        "double_straight", "e) double straight", (Fold((0.065, 0.0), math.pi, 0.13), Fold((-0.075, 0.065), 1.5 * math.pi, 0.13)),
+        "double_straight", "e) double straight",
+        (Fold((_EDGE, 0.0), math.pi, 2 * _EDGE), Fold((-0.075, _EDGE), 1.5 * math.pi, 2 * _EDGE)),
         "right half over the left, then the top over the bottom: a quarter square of four layers",
         layers=4,
     ),
     FoldProgram(
         "double_triangle", "f) double triangle",
-        (Fold((0.13 * _D, -0.13 * _D), 0.75 * math.pi, 0.26), Fold((0.026, 0.066), 1.25 * math.pi, 0.13)),
+        (_corner_crease(1, -1, _HALF_DIAGONAL), _corner_crease(1, 1, _HALF_DIAGONAL)),
         "the triangle, then its top-right half over its bottom-left half: four layers",
         layers=4,
     ),

@@ -43,6 +43,7 @@ class GoalCalibration:
     other_goals_min: float
     random_successes: int
     random_min: float
+    random_trials: int = 0
 
     @property
     def trials(self) -> int:
@@ -94,7 +95,7 @@ class CalibrationReport:
             lines.append(
                 f"| {g.goal} | {g.program_successes}/{g.trials} | {np.median(pm):.3f} / {g.program_p95:.3f} / "
                 f"{max(pm):.3f} | {g.start_mismatch:.3f} | {g.other_goals_min:.3f} | "
-                f"{g.random_successes}/{g.trials} | {g.random_min:.3f} |"
+                + (f"{g.random_successes}/{g.random_trials} | {g.random_min:.3f} |" if g.random_trials else "not run | - |")
             )
         ok = "separate" if self.worst_program_p95 < self.separation else "do NOT separate"
         lines += [
@@ -113,10 +114,18 @@ class CalibrationReport:
 
 
 def calibrate_success(
-    env: FoldEnv, *, trials: int = 20, random_folds: int = 5, seed: int = 0, goals=None, progress: bool = True
+    env: FoldEnv, *, trials: int = 20, random_folds: int = 5, seed: int = 0, goals=None, progress: bool = True,
+    random_trials: int | None = None,
 ) -> CalibrationReport:
-    if trials < 1 or random_folds < 1:
-        raise ValueError(f"trials and random_folds must be >= 1, got {trials!r} and {random_folds!r}")
+    """``random_trials`` (default ``trials``; 0 skips them) random-policy episodes per goal."""
+    random_trials = trials if random_trials is None else random_trials
+    if trials < 1 or random_folds < 1 or random_trials < 0:
+        raise ValueError(
+            f"trials and random_folds must be >= 1 and random_trials >= 0, got {trials!r}, {random_folds!r}, {random_trials!r}"
+        )
+    unknown = [n for n in (goals or ()) if n not in GOALS]
+    if unknown:
+        raise ValueError(f"unknown goals {unknown}; the library has {sorted(GOALS)}")
     names = list(goals or GOALS)
     env.set_seed(seed)
     policy = RandomFoldPolicy(seed=seed)
@@ -129,7 +138,7 @@ def calibrate_success(
         measure=asdict(env.success_measure),
         jitter={"deg": env.flat_jitter_deg, "m": env.flat_jitter_m},
     )
-    bar = tqdm(total=len(names) * (2 * trials + len(names)), desc="calibrating success", disable=not progress)
+    bar = tqdm(total=len(names) * (trials + random_trials + len(names)), desc="calibrating success", disable=not progress)
     for name in names:
         goal = goal_images[name]
         mismatch, successes = [], 0
@@ -146,7 +155,7 @@ def calibrate_success(
                 others.append(float(final["goal_mismatch"]))
             bar.update()
         random_successes, random_min = 0, math.inf
-        for _ in range(trials):
+        for _ in range(random_trials):
             td = env.reset(reset_request(ResetMode.FLAT_JITTERED, goal))
             rollout = env.rollout(random_folds, policy, tensordict=td, auto_reset=False, break_when_any_done=True)
             random_successes += bool(rollout["next", "success"].any())
@@ -161,6 +170,7 @@ def calibrate_success(
                 other_goals_min=min(others) if others else math.inf,
                 random_successes=random_successes,
                 random_min=random_min,
+                random_trials=random_trials,
             )
         )
     bar.close()

@@ -12,12 +12,13 @@ random policy succeeds; and a recommended threshold. Also writes the goal pictur
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from envs.goals import save_goal_sheet
+from envs.goals import GOALS, PAPER_GOALS, save_goal_sheet
 from foldrl.config import ConfigError, parse_config
 from foldrl.settings import EnvConfig
 from foldrl.success_calibration import calibrate_success
@@ -28,6 +29,8 @@ class CalibrateConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     trials: int = 20
     random_folds: int = 5
+    random_trials: int = -1  # random-policy episodes per goal; -1: as many as trials, 0: none
+    goals: str = "all"  # "all", "paper" (the six of Table 1) or comma-separated goal names
     seed: int = 0
     out: str = "runs/calibration"
     write_docs: bool = False
@@ -40,13 +43,22 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    goals = {"all": list(GOALS), "paper": list(PAPER_GOALS)}.get(cfg.goals, [g for g in cfg.goals.split(",") if g])
+    unknown = [g for g in goals if g not in GOALS]
+    if unknown:
+        print(f"error: unknown goals {unknown}; choose 'all', 'paper' or names from {sorted(GOALS)}", file=sys.stderr)
+        return 2
     env = cfg.env.make(seed=cfg.seed)
     tag = f"{cfg.env.backend}_{cfg.env.resolution}px"
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_goal_sheet(env, out / f"goals_{tag}.png")
+    sheet = out / f"goals_{tag}.png"
+    save_goal_sheet(env, sheet, goals)
     start = time.time()
-    report = calibrate_success(env, trials=cfg.trials, random_folds=cfg.random_folds, seed=cfg.seed, progress=cfg.progress)
+    report = calibrate_success(
+        env, trials=cfg.trials, random_folds=cfg.random_folds, seed=cfg.seed, progress=cfg.progress, goals=goals,
+        random_trials=None if cfg.random_trials < 0 else cfg.random_trials,
+    )
     seconds = time.time() - start
     text = report.markdown()
     print(text)
@@ -55,11 +67,12 @@ def main(argv=None) -> int:
     (out / f"calibration_{tag}.md").write_text(text + "\n")
     if cfg.write_docs:
         docs = Path("docs")
-        save_goal_sheet(env, docs / f"goals_{tag}.png")
+        shutil.copyfile(sheet, docs / f"goals_{tag}.png")
         (docs / f"success_calibration_{tag}.md").write_text(
             f"# Success-measure calibration: `{cfg.env.backend}` at {cfg.env.resolution} px\n\n"
             f"Command: `python recipes/calibrate_success.py --env.backend={cfg.env.backend} "
-            f"--env.resolution={cfg.env.resolution} --trials={cfg.trials} --write_docs=true` "
+            f"--env.resolution={cfg.env.resolution} --trials={cfg.trials} --random_trials={cfg.random_trials} "
+            f"--goals={cfg.goals} --write_docs=true` "
             f"({seconds:.0f} s on this machine).\n\n{text}\n"
         )
     return 0

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from envs import ResetMode, SuccessMeasure, make_env
-from envs.goals import GOALS, PAPER_GOALS, TEST_TIME_GOALS, get_goal, run_program, save_goal_sheet
+from envs.goals import GOALS, PAPER_GOALS, TEST_TIME_GOALS, FoldProgram, get_goal, run_program, save_goal_sheet
 from foldrl.success_calibration import calibrate_success
 
 from conftest import RES
@@ -18,14 +18,27 @@ def test_library_has_the_paper_goals_and_test_time_goals():
     assert len(TEST_TIME_GOALS) == 2
     train_angles = {round(i * math.pi / 4, 6) for i in range(8)}
     train_distances = {0.065, 0.13, 0.26}
-    for name in PAPER_GOALS:  # reachable with the training bins
+    for name in PAPER_GOALS:  # edge picks, each with a same-crease fold in the training bins
         for f in GOALS[name].folds:
             assert round(f.angle % (2 * math.pi), 6) in train_angles, (name, f)
-            assert round(f.distance, 6) in train_distances, (name, f)
+            assert f.distance >= 0.065, (name, f)
     needs = [(round(f.angle % (2 * math.pi), 6) in train_angles, round(f.distance, 6) in train_distances) for n in TEST_TIME_GOALS for f in GOALS[n].folds]
     assert (False, True) in needs and (True, False) in needs  # one needs a new angle, one a new distance
     with pytest.raises(ValueError, match="unknown goal 'spiral'"):
         get_goal("spiral")
+
+
+@pytest.mark.parametrize("name", PAPER_GOALS)
+def test_paper_goals_are_reachable_with_training_bins_on_the_analytic_model(env, name):
+    """The interior-pick fold with the largest training distance and the same crease gives the same state."""
+    program = GOALS[name]
+    binned = FoldProgram(name, program.title, tuple(
+        f.with_distance(max(d for d in (0.065, 0.13, 0.26) if d <= f.distance + 1e-9)) for f in program.folds
+    ))
+    assert all(round(f.distance, 6) in (0.065, 0.13, 0.26) for f in binned.folds)
+    goal = run_program(env, program).fabric_mask
+    got = run_program(env, binned).fabric_mask
+    assert (goal ^ got).mean() < 0.005
 
 
 @pytest.mark.parametrize("name", list(GOALS))

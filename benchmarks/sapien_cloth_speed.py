@@ -1,0 +1,137 @@
+"""Seconds per fold of the physical backend (SAPIEN Panda + Newton VBD towel), side by side per setting.
+
+    python benchmarks/sapien_cloth_speed.py                       # the default settings and the levers
+    python benchmarks/sapien_cloth_speed.py --variants=default    # one row
+    python benchmarks/sapien_cloth_speed.py --parallel=2          # also folds/hour with 2 envs (ParallelEnv)
+
+Each variant runs the same fold programs (triangle, double straight, double triangle: five folds of
+13-26 cm, single and multi-layer) from flat resets in one process on one CPU thread, and reports the
+median wall time per fold, where it went (cloth while carried, settle, IK, robot motion, render), and
+the quality: the fabric-mask IoU of each program's end state against the analytic env's (which folds
+exactly). The first picture's shader compile and the kernels' compile are outside the timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from envs import make_env, reset_request  # noqa: E402
+from envs.goals import fold_to_action, get_goal  # noqa: E402
+from envs.newton_cloth import ClothConfig  # noqa: E402
+
+PROGRAMS = ("triangle", "double_straight", "double_triangle")
+
+VARIANTS: dict[str, tuple[str, dict, dict]] = {
+    # name: (what changes, ClothConfig overrides, env overrides)
+    "default": ("defaults (19x19, dt 3.33 ms, 4 iterations, settle on p98 speed)", {}, {}),
+    "iterations3": ("3 VBD iterations", {"iterations": 3}, {}),
+    "grid15": ("15x15 particles", {"particles_per_side": 15}, {}),
+    "dt5ms": ("dt 5 ms", {"substep": 1 / 200}, {}),
+    "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
+    "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
+    "grid25": ("25x25 particles", {"particles_per_side": 25}, {}),
+}
+
+
+def _ideal_masks(resolution: int) -> dict[str, np.ndarray]:
+    env = make_env("ideal", resolution=resolution)
+    out = {}
+    for name in PROGRAMS:
+        td = env.reset(reset_request("flat"))
+        for fold in get_goal(name).for_towel(env.towel_size):
+            td["action"] = fold_to_action(env, fold)
+            td = env.step(td)["next"]
+        out[name] = td["fabric_mask"].numpy()
+    return out
+
+
+def run_variant(name: str, resolution: int, reference: dict[str, np.ndarray]) -> dict:
+    _, cloth_kw, env_kw = VARIANTS[name]
+    env = make_env("sapien", resolution=resolution, cloth=ClothConfig(**cloth_kw), seed=0, **env_kw)
+    env.reset(reset_request("flat"))  # shader compile and first frame, outside the timings
+    env.timings.clear()
+    fold_times, ious = [], {}
+    for program in PROGRAMS:
+        td = env.reset(reset_request("flat"))
+        for fold in get_goal(program).for_towel(env.towel_size):
+            td["action"] = fold_to_action(env, fold)
+            t = time.perf_counter()
+            td = env.step(td)["next"]
+            fold_times.append(time.perf_counter() - t)
+        mask, ref = td["fabric_mask"].numpy(), reference[program]
+        ious[program] = float((mask & ref).sum() / max(1, (mask | ref).sum()))
+    n = len(fold_times)
+    split = {k: env.timings.get(k, 0.0) / n for k in ("cloth", "settle", "ik", "robot", "render")}
+    env.close()
+    return {"median": statistics.median(fold_times), "max": max(fold_times), "split": split, "iou": ious}
+
+
+def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> float:
+    """Folds per hour of ``workers`` envs stepped together by TorchRL's ParallelEnv (random policy)."""
+    import functools
+
+    from torchrl.envs import ParallelEnv
+
+    from foldrl.policies import RandomFoldPolicy
+
+    env = ParallelEnv(workers, [functools.partial(make_env, "sapien", resolution=resolution, seed=i) for i in range(workers)])
+    policy = RandomFoldPolicy(seed=0)
+    td = env.reset()
+    td = env.step(policy(td))["next"]  # warm-up fold in every worker
+    t = time.perf_counter()
+    for _ in range(folds_per_worker):
+        td = env.step(policy(td))["next"]
+    seconds = time.perf_counter() - t
+    env.close()
+    return workers * folds_per_worker * 3600 / seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", default=",".join(k for k in VARIANTS if k != "grid25"),
+                        help=f"comma-separated, from {sorted(VARIANTS)}")
+    parser.add_argument("--resolution", type=int, default=64)
+    parser.add_argument("--parallel", type=int, default=0, help="also measure folds/hour with this many envs")
+    args = parser.parse_args()
+    names = [v for v in args.variants.split(",") if v]
+    bad = [v for v in names if v not in VARIANTS]
+    if bad:
+        raise SystemExit(f"unknown variants {bad}; choose from {sorted(VARIANTS)}")
+    torch.set_num_threads(1)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; one thread per env; "
+          f"{args.resolution} px; programs {', '.join(PROGRAMS)} (5 folds) from flat resets")
+    reference = _ideal_masks(args.resolution)
+    rows = []
+    for name in names:
+        r = run_variant(name, args.resolution, reference)
+        rows.append((name, r))
+        print(f"  {name}: {r['median']:.2f} s/fold", flush=True)
+    base = dict(rows).get("default")
+    print()
+    print("| variant | change | s/fold (median) | max | vs default | cloth carried | settle | IK | robot | render |"
+          " IoU vs analytic (tri / dbl straight / dbl tri) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, r in rows:
+        s = r["split"]
+        ratio = f"{r['median'] / base['median']:.2f}x" if base else "-"
+        iou = " / ".join(f"{r['iou'][p]:.2f}" for p in PROGRAMS)
+        print(f"| {name} | {VARIANTS[name][0]} | {r['median']:.2f} | {r['max']:.2f} | {ratio} | {s['cloth']:.2f} |"
+              f" {s['settle']:.2f} | {s['ik']:.3f} | {s['robot']:.3f} | {s['render']:.3f} | {iou} |")
+    if args.parallel:
+        one = parallel_rate(1, args.resolution)
+        many = parallel_rate(args.parallel, args.resolution)
+        print()
+        print(f"random folds per hour: 1 env {one:.0f}, {args.parallel} envs (ParallelEnv) {many:.0f} ({many / one:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,361 @@
+"""A square towel on a table, simulated with Newton's VBD solver (with self-contact) on Warp.
+
+Units inside the simulator are centimetres (VBD is better conditioned there); the public methods take
+and return metres in the table frame: ``x, y`` on the table top centred on the workspace, ``z`` up
+from the table top.
+
+Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
+an odd particle grid (folds along triangle edges), a 3.33 ms substep with self-contact detected
+before and after the solver's initialisation, few VBD iterations, the VBD colouring without bending
+constraints, Warp graph capture of one frame of substeps (CPU too), and settle detection on the 98th
+percentile of particle speed instead of a fixed settle time.
+
+The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
+by a kernel inside the captured frame, so one graph serves every phase of a fold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ClothConfig", "ClothHealth", "NewtonTowel"]
+
+CM = 100.0  # simulator units per metre
+MAX_GRASPED = 64
+
+
+@dataclass(frozen=True)
+class ClothConfig:
+    """Towel material and solver settings (lengths in metres, times in seconds)."""
+
+    size: float = 0.30
+    particles_per_side: int = 19
+    mass: float = 0.06  # kg, a small cotton towel
+    substep: float = 1.0 / 300.0
+    substeps_per_frame: int = 10
+    iterations: int = 4
+    self_contact_margin: float = 0.0025
+    self_contact_gap: float = 0.00125
+    particle_radius: float = 0.002
+    stretch_ke: float = 1.0e4
+    area_ka: float = 1.0e4
+    stretch_kd: float = 1.5e-2
+    bend_ke: float = 1.0
+    bend_kd: float = 0.5
+    table_ke: float = 1.0e5
+    table_kd: float = 10.0
+    table_mu: float = 2.5  # the VBD friction of cloth on the table is sqrt(table_mu * self_mu)
+    self_mu: float = 0.4
+    settle_speed: float = 0.01  # m/s, 98th percentile of particle speed
+    settle_min: float = 0.1
+    settle_max: float = 0.3
+    device: str | None = None  # Warp device; None: CUDA where present, else CPU
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.particles_per_side, int) and self.particles_per_side >= 5):
+            raise ValueError(f"particles_per_side must be an int >= 5, got {self.particles_per_side!r}")
+        if self.particles_per_side % 2 == 0:
+            raise ValueError(
+                f"particles_per_side must be odd (an even grid puts the diagonal crease across triangles), "
+                f"got {self.particles_per_side}"
+            )
+        if self.substeps_per_frame % 2:
+            raise ValueError(f"substeps_per_frame must be even (state buffers swap), got {self.substeps_per_frame}")
+        for name in ("size", "mass", "substep", "self_contact_margin", "particle_radius"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"ClothConfig.{name} must be a positive number, got {value!r}")
+
+    @property
+    def frame_dt(self) -> float:
+        return self.substep * self.substeps_per_frame
+
+
+@dataclass(frozen=True)
+class ClothHealth:
+    """Whether the simulated towel is still physical."""
+
+    finite: bool
+    max_speed: float  # m/s
+    max_edge_stretch: float  # longest edge / rest length
+    inside: bool  # every particle inside the allowed box
+
+    @property
+    def ok(self) -> bool:
+        return self.finite and self.inside and self.max_speed < 20.0 and self.max_edge_stretch < 3.0
+
+
+_KERNELS: dict[str, Any] = {}
+
+
+def _kernels():
+    """Warp kernels, defined on first use so that importing this module stays cheap."""
+    if _KERNELS:
+        return _KERNELS
+    import warp as wp
+
+    @wp.kernel
+    def drive_grasp(
+        alpha: float,
+        inv_dt: float,
+        count: wp.array(dtype=wp.int32),
+        index: wp.array(dtype=wp.int32),
+        offset: wp.array(dtype=wp.vec3),
+        start: wp.array(dtype=wp.vec3),
+        end: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.vec3),
+        qd: wp.array(dtype=wp.vec3),
+    ):
+        i = wp.tid()
+        if i >= count[0]:
+            return
+        target = start[0] + (end[0] - start[0]) * alpha + offset[i]
+        p = index[i]
+        qd[p] = (target - q[p]) * inv_dt
+        q[p] = target
+
+    _KERNELS["drive_grasp"] = drive_grasp
+    return _KERNELS
+
+
+class NewtonTowel:
+    """The towel simulation. Build once; ``reset_flat``/``drop`` start episodes."""
+
+    def __init__(self, config: ClothConfig | None = None) -> None:
+        import warp as wp
+
+        import newton
+
+        self.config = cfg = config or ClothConfig()
+        self._wp = wp
+        self._newton = newton
+        wp.config.quiet = True
+        wp.init()
+        self.device = wp.get_device(cfg.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
+        n = cfg.particles_per_side
+        cell = cfg.size * CM / (n - 1)
+        with wp.ScopedDevice(self.device):
+            builder = newton.ModelBuilder(gravity=(0.0, 0.0, -981.0))
+            ground = builder.default_shape_cfg.copy()
+            ground.ke, ground.kd, ground.mu = cfg.table_ke, cfg.table_kd, cfg.table_mu
+            builder.add_ground_plane(cfg=ground)
+            builder.add_cloth_grid(
+                pos=wp.vec3(-cfg.size * CM / 2, -cfg.size * CM / 2, cfg.particle_radius * CM),
+                rot=wp.quat_identity(),
+                vel=wp.vec3(0.0, 0.0, 0.0),
+                dim_x=n - 1,
+                dim_y=n - 1,
+                cell_x=cell,
+                cell_y=cell,
+                mass=cfg.mass / (n * n),
+                tri_ke=cfg.stretch_ke,
+                tri_ka=cfg.area_ka,
+                tri_kd=cfg.stretch_kd,
+                edge_ke=cfg.bend_ke,
+                edge_kd=cfg.bend_kd,
+                particle_radius=cfg.particle_radius * CM,
+            )
+            builder.color(include_bending=False)
+            self.model = model = builder.finalize(requires_grad=False)
+            model.soft_contact_ke = 1.0e4
+            model.soft_contact_kd = 1.0e1
+            model.soft_contact_mu = cfg.self_mu
+            slot = newton.solvers.SolverBase.CollisionSlot
+            freq = newton.solvers.SolverBase.CollisionFrequencyType
+            self.solver = newton.solvers.SolverVBD(
+                model,
+                iterations=cfg.iterations,
+                particle_enable_self_contact=True,
+                particle_self_contact_margin=cfg.self_contact_margin * CM,
+                particle_self_contact_gap=cfg.self_contact_gap * CM,
+                particle_topological_contact_filter_threshold=1,
+                particle_rest_shape_contact_exclusion_radius=0.5 * cell,
+                particle_vertex_contact_buffer_size=16,
+                particle_edge_contact_buffer_size=20,
+                particle_enable_tile_solve=False,
+                collision_frequency_type={slot.SOFT_SELF_CONTACT: freq.PRE_POST_INIT},
+            )
+            self.pipeline = newton.CollisionPipeline(model)
+            self.contacts = self.pipeline.contacts()
+            self.state_0 = model.state()
+            self.state_1 = model.state()
+            self.control = model.control()
+            self._grasp_count = wp.zeros(1, dtype=wp.int32)
+            self._grasp_index = wp.zeros(MAX_GRASPED, dtype=wp.int32)
+            self._grasp_offset = wp.zeros(MAX_GRASPED, dtype=wp.vec3)
+            self._grasp_start = wp.zeros(1, dtype=wp.vec3)
+            self._grasp_end = wp.zeros(1, dtype=wp.vec3)
+        self.rest = self.state_0.particle_q.numpy().astype(np.float64) / CM
+        self.rest[:, 2] = 0.0
+        self.triangles = model.tri_indices.numpy().astype(np.int64)
+        self.edges = self._unique_edges(self.triangles)
+        rest_len = np.linalg.norm(self.rest[self.edges[:, 0]] - self.rest[self.edges[:, 1]], axis=1)
+        self._rest_edge_len = rest_len
+        self.grid_uv = (self.rest[:, :2] - self.rest[:, :2].min(axis=0)) / cfg.size
+        self._mass = model.particle_mass.numpy().copy()
+        self._inv_mass = model.particle_inv_mass.numpy().copy()
+        self._grasped = np.zeros(0, np.int64)
+        self._gripper_at = np.zeros(3)
+        self.time = 0.0
+        self._graph = None
+        self._capture()
+
+    # ------------------------------------------------------------------ simulation
+    @staticmethod
+    def _unique_edges(triangles: np.ndarray) -> np.ndarray:
+        e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+        return np.unique(np.sort(e, axis=1), axis=0)
+
+    def _simulate_frame(self) -> None:
+        wp = self._wp
+        cfg = self.config
+        k = cfg.substeps_per_frame
+        drive = _kernels()["drive_grasp"]
+        for i in range(k):
+            wp.launch(
+                drive,
+                dim=MAX_GRASPED,
+                inputs=[
+                    (i + 1) / k,
+                    1.0 / cfg.substep,
+                    self._grasp_count,
+                    self._grasp_index,
+                    self._grasp_offset,
+                    self._grasp_start,
+                    self._grasp_end,
+                    self.state_0.particle_q,
+                    self.state_0.particle_qd,
+                ],
+            )
+            self.state_0.clear_forces()
+            self.pipeline.collide(self.state_0, self.contacts)
+            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, cfg.substep)
+            self.state_0, self.state_1 = self.state_1, self.state_0
+
+    def _capture(self) -> None:
+        wp = self._wp
+        with wp.ScopedDevice(self.device):
+            self.solver.rebuild_bvh(self.state_0)
+            with wp.ScopedCapture() as capture:
+                self._simulate_frame()
+            self._graph = capture.graph
+
+    def frame(self, gripper_to: np.ndarray | None = None) -> None:
+        """Advance one frame (``config.frame_dt`` s); grasped particles move linearly to ``gripper_to`` (m)."""
+        wp = self._wp
+        if gripper_to is not None:
+            target = np.asarray(gripper_to, np.float64)
+            self._grasp_start.assign(np.asarray([self._gripper_at * CM], np.float32))
+            self._grasp_end.assign(np.asarray([target * CM], np.float32))
+            self._gripper_at = target.copy()
+        else:
+            now = np.asarray([self._gripper_at * CM], np.float32)
+            self._grasp_start.assign(now)
+            self._grasp_end.assign(now)
+        with wp.ScopedDevice(self.device):
+            self.solver.rebuild_bvh(self.state_0)
+            wp.capture_launch(self._graph)
+        self.time += self.config.frame_dt
+
+    def settle(self) -> float:
+        """Step until the towel rests (98th percentile speed below the threshold) or the cap; seconds simulated."""
+        cfg = self.config
+        t = 0.0
+        while t < cfg.settle_max:
+            self.frame()
+            t += cfg.frame_dt
+            if t >= cfg.settle_min and np.percentile(self.speeds(), 98) < cfg.settle_speed:
+                break
+        return t
+
+    # ------------------------------------------------------------------ grasp
+    def grasp(self, point: np.ndarray, radius: float, depth: float = 0.006) -> int:
+        """Attach the particles within ``radius`` (xy) of ``point`` and within ``depth`` below the
+        topmost of them to the gripper at ``point``; returns how many were grasped."""
+        q = self.positions()
+        d = np.linalg.norm(q[:, :2] - np.asarray(point[:2]), axis=1)
+        near = np.flatnonzero(d <= radius)
+        if near.size == 0:
+            near = np.array([int(np.argmin(d))])
+        top = q[near, 2].max()
+        picked = near[q[near, 2] >= top - depth]
+        picked = picked[np.argsort(d[picked])][:MAX_GRASPED]
+        self._gripper_at = np.asarray(point, np.float64).copy()
+        offsets = (q[picked] - self._gripper_at) * CM
+        self._set_grasp(picked, offsets)
+        return int(picked.size)
+
+    def release(self) -> None:
+        self._set_grasp(np.zeros(0, np.int64), np.zeros((0, 3)))
+
+    def _set_grasp(self, picked: np.ndarray, offsets: np.ndarray) -> None:
+        mass, inv = self._mass.copy(), self._inv_mass.copy()
+        mass[picked] = 0.0
+        inv[picked] = 0.0
+        self.model.particle_mass.assign(mass.astype(np.float32))
+        self.model.particle_inv_mass.assign(inv.astype(np.float32))
+        index = np.zeros(MAX_GRASPED, np.int32)
+        index[: picked.size] = picked
+        off = np.zeros((MAX_GRASPED, 3), np.float32)
+        off[: picked.size] = offsets
+        self._grasp_index.assign(index)
+        self._grasp_offset.assign(off)
+        self._grasp_count.assign(np.asarray([picked.size], np.int32))
+        if picked.size == 0:  # released particles start at rest
+            qd = self.state_0.particle_qd.numpy()
+            qd[self._grasped] = 0.0
+            self.state_0.particle_qd.assign(qd)
+        self._grasped = picked
+
+    @property
+    def grasped(self) -> np.ndarray:
+        return self._grasped.copy()
+
+    # ------------------------------------------------------------------ state
+    def positions(self) -> np.ndarray:
+        """Particle positions, metres, ``[N, 3]``."""
+        return self.state_0.particle_q.numpy().astype(np.float64) / CM
+
+    def speeds(self) -> np.ndarray:
+        return np.linalg.norm(self.state_0.particle_qd.numpy(), axis=1) / CM
+
+    def set_positions(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
+        q = np.asarray(q, np.float64)
+        if q.shape != self.rest.shape:
+            raise ValueError(f"towel state has {q.shape} positions, this towel has {self.rest.shape}")
+        self.release()
+        for state in (self.state_0, self.state_1):
+            state.particle_q.assign((q * CM).astype(np.float32))
+            state.particle_qd.assign(np.zeros_like(q, np.float32) if qd is None else (qd * CM).astype(np.float32))
+
+    def reset_flat(self, angle: float = 0.0, offset=(0.0, 0.0)) -> None:
+        c, s = math.cos(angle), math.sin(angle)
+        q = self.rest.copy()
+        q[:, :2] = q[:, :2] @ np.array([[c, -s], [s, c]]).T + np.asarray(offset)
+        q[:, 2] = self.config.particle_radius
+        self.set_positions(q)
+        self.time = 0.0
+
+    def health(self, box_half: float, height: float = 0.6) -> ClothHealth:
+        q = self.positions()
+        finite = bool(np.isfinite(q).all())
+        if not finite:
+            return ClothHealth(False, math.inf, math.inf, False)
+        stretch = np.linalg.norm(q[self.edges[:, 0]] - q[self.edges[:, 1]], axis=1) / self._rest_edge_len
+        inside = bool((np.abs(q[:, :2]) <= box_half).all() and (q[:, 2] > -0.01).all() and (q[:, 2] < height).all())
+        speed = self.speeds()
+        return ClothHealth(finite, float(speed.max()), float(stretch.max()), inside)
+
+    def get_state(self) -> dict[str, Any]:
+        return {
+            "q": self.positions(),
+            "qd": self.state_0.particle_qd.numpy().astype(np.float64) / CM,
+            "config": asdict(self.config),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.set_positions(state["q"], state.get("qd"))

@@ -1,0 +1,133 @@
+"""The physical backend with the real simulators: SAPIEN renders, Newton VBD folds the towel.
+
+One env (64 px) is shared by the module's tests; each test starts from its own reset.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from torchrl.envs.utils import check_env_specs
+
+from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
+from envs.goals import fold_to_action, get_goal
+
+from conftest import RES
+
+
+@pytest.fixture(scope="module")
+def sim():
+    e = make_env("sapien", resolution=RES, seed=0)
+    yield e
+    e.close()
+
+
+def fold_at(env, td, x, y, angle, distance):
+    r, c = env.camera.world_to_pixel(x, y)
+    td["action"] = fold_action(float(r), float(c), angle, distance)
+    return env.step(td)["next"]
+
+
+def test_check_env_specs(sim):
+    check_env_specs(sim)
+
+
+def test_flat_towel_fills_the_expected_pixels(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    mask = td["fabric_mask"].numpy()
+    rows, cols = np.nonzero(mask)
+    # 30 cm towel in a 33 cm view: 58.2 of 64 px, centred (the wrist camera's pinhole image of the table
+    # plane equals the orthographic camera model)
+    edge = (RES - RES * 0.30 / 0.33) / 2
+    assert abs(rows.min() - edge) <= 1.0 and abs(cols.min() - edge) <= 1.0
+    assert abs((RES - 1 - rows.max()) - edge) <= 1.0 and abs((RES - 1 - cols.max()) - edge) <= 1.0
+    assert mask.mean() == pytest.approx((0.30 / 0.33) ** 2, abs=0.03)
+
+
+def test_a_real_fold_moves_the_mask_the_way_the_fold_says(sim):
+    """Right half over the left half (13 cm to the left): the right half of the mask goes, the left stays."""
+    ideal = make_env("ideal", resolution=RES)
+    fold = get_goal("double_straight").for_towel(0.30)[0]
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    before = td["fabric_mask"].numpy()
+    td["action"] = fold_to_action(sim, fold)
+    td = sim.step(td)["next"]
+    assert FoldStatus(int(td["fold_status"])) is FoldStatus.OK
+    after = td["fabric_mask"].numpy()
+    half = RES // 2
+    assert after[:, : half - 2].mean() > 0.9 * before[:, : half - 2].mean()  # the left half stays covered
+    assert after[:, half + 4 :].mean() < 0.15 * before[:, half + 4 :].mean()  # the right half is lifted off
+    assert after.sum() == pytest.approx(before.sum() / 2, rel=0.15)
+    tdi = ideal.reset(reset_request(ResetMode.FLAT))
+    tdi["action"] = fold_to_action(ideal, fold)
+    expected = ideal.step(tdi)["next"]["fabric_mask"].numpy()
+    iou = (after & expected).sum() / (after | expected).sum()
+    assert iou > 0.8
+    # the folded half lies on top: the towel is two layers thick over the left half
+    z = sim.towel.positions()[:, 2]
+    assert z.max() > 0.003
+
+
+def test_off_fabric_pick_snaps_to_the_nearest_fabric_pixel(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    before = td["fabric_mask"].numpy()
+    snapped = sim.events["snapped_picks"]
+    td["action"] = fold_action(RES / 2, RES - 1, math.pi, 0.10)  # right of the towel's right edge
+    td = sim.step(td)["next"]
+    assert sim.events["snapped_picks"] == snapped + 1
+    assert FoldStatus(int(td["fold_status"])) is FoldStatus.OK
+    assert td["fabric_mask"].numpy().sum() < 0.9 * before.sum()
+
+
+def test_place_off_the_table_is_refused_and_nothing_moves(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    q = sim.towel.positions()
+    td = fold_at(sim, td, 0.1, 0.0, 0.0, 0.45)
+    assert FoldStatus(int(td["fold_status"])) is FoldStatus.OUT_OF_WORKSPACE
+    np.testing.assert_allclose(sim.towel.positions(), q, atol=1e-6)
+
+
+def test_unreachable_grasp_is_reported_not_raised(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    q = sim.towel.positions()
+    original = sim.scene.solve_ik
+    sim.scene.solve_ik = lambda pose, seed, tol=2e-3: None if pose.p[2] < 0.05 else original(pose, seed, tol)
+    try:
+        td = fold_at(sim, td, 0.1, 0.0, math.pi, 0.1)
+    finally:
+        sim.scene.solve_ik = original
+    assert FoldStatus(int(td["fold_status"])) is FoldStatus.UNREACHABLE
+    np.testing.assert_allclose(sim.towel.positions(), q, atol=1e-6)
+
+
+def test_non_finite_cloth_is_flagged_and_the_env_recovers(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    q = sim.towel.positions()
+    q[5, 2] = np.nan
+    sim.towel.set_positions(q)
+    unstable = sim.events["sim_unstable"]
+    td = fold_at(sim, td, 0.1, 0.0, math.pi, 0.1)
+    assert FoldStatus(int(td["fold_status"])) is FoldStatus.SIM_UNSTABLE
+    assert sim.events["sim_unstable"] == unstable + 1
+    assert np.isfinite(sim.towel.positions()).all()
+    assert td["fabric_mask"].numpy().mean() == pytest.approx((0.30 / 0.33) ** 2, abs=0.04)  # flat again
+
+
+def test_state_round_trip_reproduces_the_picture(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    td = fold_at(sim, td, -0.12, 0.12, -math.pi / 4, 0.12)
+    saved, pixels = sim.get_state(), td["pixels"].numpy()
+    fold_at(sim, td, 0.12, 0.0, math.pi, 0.1)
+    sim.set_state(saved)
+    again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
+    assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
+
+
+def test_soft_reset_drops_the_towel_somewhere_new(sim):
+    flat = sim.reset(reset_request(ResetMode.FLAT))["fabric_mask"].numpy()
+    first = sim.reset(reset_request(ResetMode.SOFT))["fabric_mask"].numpy()
+    second = sim.reset(reset_request(ResetMode.SOFT))["fabric_mask"].numpy()
+    q = sim.towel.positions()
+    assert np.isfinite(q).all() and np.abs(q[:, :2]).max() < 0.3
+    assert 0.1 < first.mean() < flat.mean() - 0.05  # crumpled, partly folded onto itself
+    assert (first ^ second).mean() > 0.02  # the landing differs between drops
