@@ -32,13 +32,13 @@ PROGRAMS = ("triangle", "double_straight", "double_triangle")
 
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # name: (what changes, ClothConfig overrides, env overrides)
-    "default": ("defaults (19x19, dt 3.33 ms, 4 iterations, settle on p98 speed)", {}, {}),
+    "default": ("defaults (11x11 + cell centres, dt 3.33 ms, 4 iterations, settle on p98 speed)", {}, {}),
     "iterations3": ("3 VBD iterations", {"iterations": 3}, {}),
-    "grid15": ("15x15 particles", {"particles_per_side": 15}, {}),
     "dt5ms": ("dt 5 ms", {"substep": 1 / 200}, {}),
     "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
     "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
-    "grid25": ("25x25 particles", {"particles_per_side": 25}, {}),
+    "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
+    "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),
 }
 
 
@@ -97,7 +97,7 @@ def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> f
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variants", default=",".join(k for k in VARIANTS if k != "grid25"),
+    parser.add_argument("--variants", default=",".join(k for k in VARIANTS if k != "grid19"),
                         help=f"comma-separated, from {sorted(VARIANTS)}")
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--parallel", type=int, default=0, help="also measure folds/hour with this many envs")

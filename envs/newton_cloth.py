@@ -33,7 +33,7 @@ class ClothConfig:
     """Towel material and solver settings (lengths in metres, times in seconds)."""
 
     size: float = 0.30
-    particles_per_side: int = 19
+    particles_per_side: int = 11  # grid vertices per side; every cell also has a centre vertex
     mass: float = 0.06  # kg, a small cotton towel
     substep: float = 1.0 / 300.0
     substeps_per_frame: int = 10
@@ -41,10 +41,12 @@ class ClothConfig:
     self_contact_margin: float = 0.0025
     self_contact_gap: float = 0.00125
     particle_radius: float = 0.002
+    contact_exclusion_cells: float = 0.5  # self-contact ignored between particles this close (cells) at rest
+    contact_filter_rings: int = 1  # self-contact ignored between elements this many mesh rings apart
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4
     stretch_kd: float = 1.5e-2
-    bend_ke: float = 1.0
+    bend_ke: float = 5.0
     bend_kd: float = 0.5
     table_ke: float = 1.0e5
     table_kd: float = 10.0
@@ -60,8 +62,7 @@ class ClothConfig:
             raise ValueError(f"particles_per_side must be an int >= 5, got {self.particles_per_side!r}")
         if self.particles_per_side % 2 == 0:
             raise ValueError(
-                f"particles_per_side must be odd (an even grid puts the diagonal crease across triangles), "
-                f"got {self.particles_per_side}"
+                f"particles_per_side must be odd (so that the centre lines are mesh edges), got {self.particles_per_side}"
             )
         if self.substeps_per_frame % 2:
             raise ValueError(f"substeps_per_frame must be even (state buffers swap), got {self.substeps_per_frame}")
@@ -87,6 +88,26 @@ class ClothHealth:
     @property
     def ok(self) -> bool:
         return self.finite and self.inside and self.max_speed < 20.0 and self.max_edge_stretch < 3.0
+
+
+def crossed_grid(n: int, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """A square of ``n`` x ``n`` grid vertices plus one vertex at every cell's centre, four triangles per
+    cell, centred on the origin: folds along the grid axes and along both diagonals all lie on mesh
+    edges (a plain grid with one diagonal per cell puts creases of the other diagonal across
+    triangles, and such a fold springs open)."""
+    u = (np.arange(n) / (n - 1) - 0.5) * size
+    gx, gy = np.meshgrid(u, u, indexing="xy")
+    corners = np.stack([gx.ravel(), gy.ravel(), np.zeros(n * n)], axis=1)
+    c = (u[:-1] + u[1:]) / 2
+    cx, cy = np.meshgrid(c, c, indexing="xy")
+    centres = np.stack([cx.ravel(), cy.ravel(), np.zeros((n - 1) ** 2)], axis=1)
+    tris = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            v00, v10, v11, v01 = j * n + i, j * n + i + 1, (j + 1) * n + i + 1, (j + 1) * n + i
+            m = n * n + j * (n - 1) + i
+            tris += [(v00, v10, m), (v10, v11, m), (v11, v01, m), (v01, v00, m)]
+    return np.concatenate([corners, centres]), np.asarray(tris, np.int64)
 
 
 _KERNELS: dict[str, Any] = {}
@@ -143,15 +164,15 @@ class NewtonTowel:
             ground = builder.default_shape_cfg.copy()
             ground.ke, ground.kd, ground.mu = cfg.table_ke, cfg.table_kd, cfg.table_mu
             builder.add_ground_plane(cfg=ground)
-            builder.add_cloth_grid(
-                pos=wp.vec3(-cfg.size * CM / 2, -cfg.size * CM / 2, cfg.particle_radius * CM),
+            vertices, triangles = crossed_grid(n, cfg.size * CM)
+            builder.add_cloth_mesh(
+                pos=wp.vec3(0.0, 0.0, cfg.particle_radius * CM),
                 rot=wp.quat_identity(),
+                scale=1.0,
                 vel=wp.vec3(0.0, 0.0, 0.0),
-                dim_x=n - 1,
-                dim_y=n - 1,
-                cell_x=cell,
-                cell_y=cell,
-                mass=cfg.mass / (n * n),
+                vertices=[wp.vec3(*v) for v in vertices],
+                indices=triangles.reshape(-1).tolist(),
+                density=cfg.mass / (cfg.size * CM) ** 2,
                 tri_ke=cfg.stretch_ke,
                 tri_ka=cfg.area_ka,
                 tri_kd=cfg.stretch_kd,
@@ -172,8 +193,8 @@ class NewtonTowel:
                 particle_enable_self_contact=True,
                 particle_self_contact_margin=cfg.self_contact_margin * CM,
                 particle_self_contact_gap=cfg.self_contact_gap * CM,
-                particle_topological_contact_filter_threshold=1,
-                particle_rest_shape_contact_exclusion_radius=0.5 * cell,
+                particle_topological_contact_filter_threshold=cfg.contact_filter_rings,
+                particle_rest_shape_contact_exclusion_radius=cfg.contact_exclusion_cells * cell,
                 particle_vertex_contact_buffer_size=16,
                 particle_edge_contact_buffer_size=20,
                 particle_enable_tile_solve=False,
@@ -244,9 +265,15 @@ class NewtonTowel:
                 self._simulate_frame()
             self._graph = capture.graph
 
-    def frame(self, gripper_to: np.ndarray | None = None) -> None:
-        """Advance one frame (``config.frame_dt`` s); grasped particles move linearly to ``gripper_to`` (m)."""
+    def frame(self, gripper_to: np.ndarray | None = None, grasp_rotation: np.ndarray | None = None) -> None:
+        """Advance one frame (``config.frame_dt`` s); grasped particles move linearly to ``gripper_to`` (m),
+        their offsets from the gripper turned by ``grasp_rotation`` (3x3, relative to the grasp's start):
+        cloth pinched between fingers pivots about the finger line as a flap turns over."""
         wp = self._wp
+        if grasp_rotation is not None and self._grasped.size:
+            off = np.zeros((MAX_GRASPED, 3), np.float32)
+            off[: self._grasped.size] = self._grasp_offsets0 @ np.asarray(grasp_rotation, np.float64).T
+            self._grasp_offset.assign(off)
         if gripper_to is not None:
             target = np.asarray(gripper_to, np.float64)
             self._grasp_start.assign(np.asarray([self._gripper_at * CM], np.float32))
@@ -305,6 +332,7 @@ class NewtonTowel:
         self._grasp_index.assign(index)
         self._grasp_offset.assign(off)
         self._grasp_count.assign(np.asarray([picked.size], np.int32))
+        self._grasp_offsets0 = np.asarray(offsets, np.float64).reshape(-1, 3)
         if picked.size == 0:  # released particles start at rest
             qd = self.state_0.particle_qd.numpy()
             qd[self._grasped] = 0.0

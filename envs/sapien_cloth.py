@@ -43,6 +43,12 @@ SOFT_RESET_HEIGHT = 0.22  # m, the fixed drop height of a soft reset
 TABLE_HALF = 0.30  # m, the table (and the allowed place points) around the workspace centre
 
 
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix about a unit ``axis`` (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+
+
 def _min_jerk(a: float) -> float:
     return 10 * a**3 - 15 * a**4 + 6 * a**5
 
@@ -166,12 +172,12 @@ class SapienClothFoldEnv(FoldEnv):
             self.scene.set_qpos(q_from + (q_to - q_from) * a, gripper)
             self._record()
 
-    def _carry(self, plan: list[np.ndarray], path: list[np.ndarray], gripper: float) -> None:
-        """Follow a TCP path with the towel simulated, the grasp (if any) moving with the TCP."""
-        for q, point in zip(plan, path):
+    def _carry(self, plan: list[np.ndarray], path: list[np.ndarray], gripper: float, turns=None) -> None:
+        """Follow a TCP path with the towel simulated, the grasp moving (and, with ``turns``, pivoting) with the TCP."""
+        for i, (q, point) in enumerate(zip(plan, path)):
             self.scene.set_qpos(q, gripper)
             t0 = time.perf_counter()
-            self.towel.frame(point)
+            self.towel.frame(point, None if turns is None else turns[i])
             self._timed("cloth", t0)
             self._record()
 
@@ -204,27 +210,35 @@ class SapienClothFoldEnv(FoldEnv):
         return angle, (float(offset[0]), float(offset[1]))
 
     # ------------------------------------------------------------------ the fold primitive
-    def _carry_path(self, pick: np.ndarray, place_xy: np.ndarray, lift: float, move_time: float) -> list[np.ndarray]:
+    def _carry_path(self, pick: np.ndarray, place_xy: np.ndarray, lift: float, move_time: float):
         """TCP positions, one per frame: the picked point travels on an arc over the crease (the
-        bisector of pick and place) and comes down just above the place point's surface."""
+        bisector of pick and place) and comes down just above the place point's surface. Also the
+        rotation of the pinched cloth per frame: it pivots in the fingers about the horizontal axis
+        across the fold, by the angle the arc has turned about the crease (0 -> 180 deg)."""
         frame_dt = self.towel.config.frame_dt
         q = self.towel.positions()
         near_place = np.linalg.norm(q[:, :2] - place_xy, axis=1) < 0.03
         landing_z = float(q[near_place, 2].max()) if near_place.any() else 0.0
         end = np.array([place_xy[0], place_xy[1], max(landing_z, 0.0) + RELEASE_HEIGHT])
+        u = np.append(place_xy - pick[:2], 0.0)
+        u /= max(float(np.linalg.norm(u)), 1e-12)
+        axis = np.cross([0.0, 0.0, 1.0], u)
+        crease = 0.5 * (pick + end)
         frames = max(2, int(round(move_time / frame_dt)))
-        path = []
+        path, turns = [], []
         for i in range(1, frames + 1):
             s = _min_jerk(i / frames)
             point = pick + (end - pick) * (0.5 * (1.0 - math.cos(math.pi * s)))
             point[2] = pick[2] + (end[2] - pick[2]) * s + lift * math.sin(math.pi * s)
             path.append(point)
-        return path
+            rel = point - crease
+            turns.append(_rotation(axis, math.atan2(rel[2], -(rel @ u))))
+        return path, turns
 
     def _pick_and_place(self, pick: np.ndarray, place_xy: np.ndarray, yaw: float, lift: float, move_time: float) -> FoldStatus:
         """Grasp at ``pick`` (3-D), carry along a half circle to ``place_xy``, release, settle."""
         frame_dt = self.towel.config.frame_dt
-        path = self._carry_path(pick, place_xy, lift, move_time)
+        path, turns = self._carry_path(pick, place_xy, lift, move_time)
         above_pick = pick + np.array([0.0, 0.0, PRE_GRASP_HEIGHT])
         above_place = path[-1] + np.array([0.0, 0.0, PRE_GRASP_HEIGHT])
         approach = self._plan([(above_pick, yaw), (pick, yaw)])
@@ -248,7 +262,7 @@ class SapienClothFoldEnv(FoldEnv):
         grasped = self.towel.grasp(pick, GRASP_RADIUS)
         if grasped == 0:
             return FoldStatus.GRASP_FAILED
-        self._carry(carry, path, 0.0)
+        self._carry(carry, path, 0.0, turns)
         self.towel.release()
         t0 = time.perf_counter()
         self.scene.set_qpos(carry[-1], FINGER_OPEN)
