@@ -149,12 +149,13 @@ class NewtonTowel:
     def __init__(self, config: ClothConfig | None = None) -> None:
         import warp as wp
 
+        wp.config.quiet = True  # no banner, no per-module load lines (set before newton initialises warp)
+        wp.config.log_level = wp.LOG_WARNING
         import newton
 
         self.config = cfg = config or ClothConfig()
         self._wp = wp
         self._newton = newton
-        wp.config.quiet = True
         wp.init()
         self.device = wp.get_device(cfg.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
         n = cfg.particles_per_side

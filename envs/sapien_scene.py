@@ -248,6 +248,16 @@ class PandaClothScene:
             raise RuntimeError("this scene was built without an overview camera (overview_resolution=0)")
         return self._picture(self.overview_camera)
 
+    def towel_segmentation(self) -> np.ndarray:
+        """Bool ``[H, W]``: where the wrist camera sees the towel, from SAPIEN's segmentation picture
+        (the render-side truth the colour mask is checked against)."""
+        if self._towel_entity is None:
+            raise RuntimeError("no towel mesh in the scene yet")
+        self.scene.update_render()
+        self.wrist_camera.take_picture()
+        seg = self.wrist_camera.get_picture("Segmentation")
+        return seg[..., 1] == self._towel_entity.per_scene_id
+
     def wrist_camera_pose(self):
         return self.wrist_camera.global_pose
 

@@ -68,6 +68,15 @@ def test_a_real_fold_moves_the_mask_the_way_the_fold_says(sim):
     assert z.max() > 0.003
 
 
+def test_colour_mask_agrees_with_sapien_segmentation(sim):
+    td = sim.reset(reset_request(ResetMode.FLAT))
+    td = fold_at(sim, td, 0.14, -0.14, 0.75 * math.pi, 0.2)
+    mask = td["fabric_mask"].numpy()
+    seg = sim.scene.towel_segmentation()
+    assert seg.any()
+    assert (mask & seg).sum() / (mask | seg).sum() > 0.97
+
+
 def test_off_fabric_pick_snaps_to_the_nearest_fabric_pixel(sim):
     td = sim.reset(reset_request(ResetMode.FLAT))
     before = td["fabric_mask"].numpy()
