@@ -50,6 +50,8 @@ class ClothConfig:
     bend_kd: float = 0.5
     table_ke: float = 1.0e5
     table_kd: float = 10.0
+    contact_ke: float = 1.0e4  # particle contact stiffness (VBD's soft_contact_ke)
+    contact_kd: float = 10.0
     table_mu: float = 2.5  # the VBD friction of cloth on the table is sqrt(table_mu * self_mu)
     self_mu: float = 0.4
     settle_speed: float = 0.01  # m/s, 98th percentile of particle speed
@@ -183,8 +185,8 @@ class NewtonTowel:
             )
             builder.color(include_bending=False)
             self.model = model = builder.finalize(requires_grad=False)
-            model.soft_contact_ke = 1.0e4
-            model.soft_contact_kd = 1.0e1
+            model.soft_contact_ke = cfg.contact_ke
+            model.soft_contact_kd = cfg.contact_kd
             model.soft_contact_mu = cfg.self_mu
             slot = newton.solvers.SolverBase.CollisionSlot
             freq = newton.solvers.SolverBase.CollisionFrequencyType

@@ -31,10 +31,12 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
 
 from envs import FoldStatus
+
+UNUSABLE_STATUSES = (FoldStatus.SIM_UNSTABLE, FoldStatus.ROBOT_ERROR, FoldStatus.ABORTED)
 
 __all__ = ["FoldDataset", "DatasetSettingsError", "RECORD_KEYS", "software_versions"]
 
@@ -234,9 +236,27 @@ class FoldDataset:
         _atomic_write_json(self.path / "metadata.json", self.metadata)
 
     # ------------------------------------------------------------------ reading
+    def usable(self) -> torch.Tensor:
+        """Indices of the transitions to learn from: all but those whose fold the backend flagged as a
+        simulator or robot failure (their next observation is the recovery state, not the fold's)."""
+        statuses = self.storage[: len(self)]["next", "fold_status"].reshape(-1)
+        bad = torch.zeros_like(statuses, dtype=torch.bool)
+        for status in UNUSABLE_STATUSES:
+            bad |= statuses == int(status)
+        return torch.nonzero(~bad).reshape(-1)
+
     def sampler_buffer(self, batch_size: int, transform=None) -> TensorDictReplayBuffer:
-        """A replay buffer sampling uniformly from this dataset's storage (read only)."""
-        rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size, checkpointer=_AtomicCheckpointer())
+        """A replay buffer sampling uniformly from this dataset's usable transitions (read only): the
+        on-disk storage itself, or an in-memory copy of the usable ones where some are flagged."""
+        keep = self.usable()
+        if len(keep) == 0:
+            raise ValueError(f"{self.path} has no usable transitions (fold statuses: {self.status_counts()})")
+        if len(keep) == len(self):
+            rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size, checkpointer=_AtomicCheckpointer())
+        else:
+            subset = LazyTensorStorage(len(keep))
+            subset.set(torch.arange(len(keep)), self.storage[keep])
+            rb = TensorDictReplayBuffer(storage=subset, batch_size=batch_size)
         if transform is not None:
             rb.append_transform(transform)
         return rb

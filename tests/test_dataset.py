@@ -124,3 +124,22 @@ def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):
     sessions = ds.metadata["sessions"]
     assert len(sessions) == 2 and sessions[1]["transitions_before"] == n_killed
     assert sum(ds.metadata["counters"].values()) == size
+
+
+def test_flagged_transitions_are_kept_but_never_sampled(tmp_path):
+    """A simulator failure's transition stays on disk (counted) but the learner never draws it."""
+    from envs import FoldStatus
+
+    collect(_cfg(tmp_path / "ds", "--size=10"))
+    ds = FoldDataset.open(tmp_path / "ds")
+    row = ds.storage[3]
+    row["next", "fold_status"] = torch.tensor([int(FoldStatus.SIM_UNSTABLE)])
+    ds.storage.set(3, row)
+    ds.end_session()
+    ds = FoldDataset.open(tmp_path / "ds")
+    assert len(ds) == 10 and ds.metadata["counters"]["SIM_UNSTABLE"] == 1
+    assert 3 not in ds.usable().tolist() and len(ds.usable()) == 9
+    flagged_action = ds[3]["action"]
+    batch = ds.sampler_buffer(batch_size=200).sample()
+    assert not (batch["action"] == flagged_action).all(dim=1).any()
+    assert (batch["next", "fold_status"] != int(FoldStatus.SIM_UNSTABLE)).all()
