@@ -146,7 +146,7 @@ def _kernels():
 
 
 class NewtonTowel:
-    """The towel simulation. Build once; ``reset_flat``/``drop`` start episodes."""
+    """The towel simulation. Build once; ``reset_flat`` or ``set_positions`` start an episode."""
 
     def __init__(self, config: ClothConfig | None = None) -> None:
         import warp as wp
@@ -157,7 +157,6 @@ class NewtonTowel:
 
         self.config = cfg = config or ClothConfig()
         self._wp = wp
-        self._newton = newton
         wp.init()
         self.device = wp.get_device(cfg.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
         n = cfg.particles_per_side
@@ -223,6 +222,7 @@ class NewtonTowel:
         self._mass = model.particle_mass.numpy().copy()
         self._inv_mass = model.particle_inv_mass.numpy().copy()
         self._grasped = np.zeros(0, np.int64)
+        self._grasp_offsets0 = np.zeros((0, 3))
         self._gripper_at = np.zeros(3)
         self.time = 0.0
         self._graph = None
@@ -277,27 +277,25 @@ class NewtonTowel:
             off = np.zeros((MAX_GRASPED, 3), np.float32)
             off[: self._grasped.size] = self._grasp_offsets0 @ np.asarray(grasp_rotation, np.float64).T
             self._grasp_offset.assign(off)
-        if gripper_to is not None:
-            target = np.asarray(gripper_to, np.float64)
-            self._grasp_start.assign(np.asarray([self._gripper_at * CM], np.float32))
-            self._grasp_end.assign(np.asarray([target * CM], np.float32))
-            self._gripper_at = target.copy()
-        else:
-            now = np.asarray([self._gripper_at * CM], np.float32)
-            self._grasp_start.assign(now)
-            self._grasp_end.assign(now)
+        target = self._gripper_at if gripper_to is None else np.asarray(gripper_to, np.float64).copy()
+        self._grasp_start.assign(np.asarray([self._gripper_at * CM], np.float32))
+        self._grasp_end.assign(np.asarray([target * CM], np.float32))
+        self._gripper_at = target
         with wp.ScopedDevice(self.device):
             self.solver.rebuild_bvh(self.state_0)
             wp.capture_launch(self._graph)
         self.time += self.config.frame_dt
 
-    def settle(self) -> float:
-        """Step until the towel rests (98th percentile speed below the threshold) or the cap; seconds simulated."""
+    def settle(self, on_frame=None) -> float:
+        """Step until the towel rests (98th percentile speed below the threshold) or the cap; seconds
+        simulated. ``on_frame()`` (optional) runs after every frame."""
         cfg = self.config
         t = 0.0
         while t < cfg.settle_max:
             self.frame()
             t += cfg.frame_dt
+            if on_frame is not None:
+                on_frame()
             if t >= cfg.settle_min and np.percentile(self.speeds(), 98) < cfg.settle_speed:
                 break
         return t

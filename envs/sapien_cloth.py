@@ -149,10 +149,11 @@ class SapienClothFoldEnv(FoldEnv):
         self.events["snapped_picks"] += 1
         return float(rows[k]), float(cols[k])
 
-    def _plan(self, waypoints: list[tuple[np.ndarray, float]]) -> list[np.ndarray] | None:
-        """IK for a list of (TCP position, yaw); ``None`` if any pose is unreachable."""
+    def _plan(self, waypoints: list[tuple[np.ndarray, float]], seed: np.ndarray | None = None) -> list[np.ndarray] | None:
+        """IK for a list of (TCP position, yaw), each seeded with the previous solution (the first with
+        ``seed``, default the arm's current joints); ``None`` if any pose is unreachable."""
         t0 = time.perf_counter()
-        seed = self.scene.qpos
+        seed = self.scene.qpos if seed is None else seed
         plan = []
         for point, yaw in waypoints:
             q = self.scene.solve_ik(self.scene.grasp_pose(point, yaw), seed)
@@ -183,14 +184,7 @@ class SapienClothFoldEnv(FoldEnv):
 
     def _settle(self) -> None:
         t0 = time.perf_counter()
-        cfg = self.towel.config
-        t = 0.0
-        while t < cfg.settle_max:
-            self.towel.frame()
-            t += cfg.frame_dt
-            self._record()
-            if t >= cfg.settle_min and np.percentile(self.towel.speeds(), 98) < cfg.settle_speed:
-                break
+        self.towel.settle(on_frame=self._record)
         self._timed("settle", t0)
 
     def _check_health(self) -> bool:
@@ -237,7 +231,6 @@ class SapienClothFoldEnv(FoldEnv):
 
     def _pick_and_place(self, pick: np.ndarray, place_xy: np.ndarray, yaw: float, lift: float, move_time: float) -> FoldStatus:
         """Grasp at ``pick`` (3-D), carry along a half circle to ``place_xy``, release, settle."""
-        frame_dt = self.towel.config.frame_dt
         path, turns = self._carry_path(pick, place_xy, lift, move_time)
         above_pick = pick + np.array([0.0, 0.0, PRE_GRASP_HEIGHT])
         above_place = path[-1] + np.array([0.0, 0.0, PRE_GRASP_HEIGHT])
@@ -247,10 +240,7 @@ class SapienClothFoldEnv(FoldEnv):
         carry = self._plan([(p, yaw) for p in path])
         if carry is None:
             return FoldStatus.UNREACHABLE
-        scene_seed = self.scene.qpos
-        self.scene.qpos = carry[-1]
-        retract = self._plan([(above_place, yaw)])
-        self.scene.qpos = scene_seed
+        retract = self._plan([(above_place, yaw)], seed=carry[-1])
         if retract is None:
             return FoldStatus.UNREACHABLE
         t0 = time.perf_counter()
@@ -306,14 +296,12 @@ class SapienClothFoldEnv(FoldEnv):
     # ------------------------------------------------------------------ resets
     def _soft_reset(self) -> None:
         """Grasp the towel near its centre, lift to a fixed height, drop, settle."""
-        mask = self._last_mask
         q = self.towel.positions()
         centre = q[:, :2].mean(axis=0)
         jitter = self._rng.normal(0.0, 0.02, size=2)
         target = centre + np.clip(jitter, -0.04, 0.04)
         k = int(np.argmin(np.linalg.norm(q[:, :2] - target, axis=1)))
         pick = q[k].copy()
-        del mask
         yaw = float(self._rng.uniform(0.0, math.pi))
         frame_dt = self.towel.config.frame_dt
         lift_frames = int(round(0.8 / frame_dt))

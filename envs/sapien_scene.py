@@ -136,6 +136,7 @@ class PandaClothScene:
         self._qmask[:ARM_JOINTS] = 1
         self.qpos = REST_QPOS.copy()
         self.robot.set_qpos(self.qpos)
+        self.hand_to_tcp = np.asarray((self.hand.entity_pose.inv() * self.tcp.entity_pose).p, np.float64)
 
         # The wrist camera: on the hand, looking along the approach axis (hand +z), image "up" = hand +x.
         half = camera.workspace_size / 2
@@ -168,14 +169,7 @@ class PandaClothScene:
         rot = _look_down_rotation(math.pi / 2)  # hand x = world +y
         cam_world = np.array([0.0, 0.0, self.camera_height])
         hand_pos = cam_world - rot @ self._cam_offset
-        tcp_in_hand = self.hand_to_tcp
-        return self._sapien.Pose(hand_pos + rot @ tcp_in_hand, _mat_to_quat(rot))
-
-    @property
-    def hand_to_tcp(self) -> np.ndarray:
-        if not hasattr(self, "_hand_to_tcp"):
-            self._hand_to_tcp = np.asarray((self.hand.entity_pose.inv() * self.tcp.entity_pose).p, np.float64)
-        return self._hand_to_tcp
+        return self._sapien.Pose(hand_pos + rot @ self.hand_to_tcp, _mat_to_quat(rot))
 
     def grasp_pose(self, point, yaw: float):
         """Top-down TCP pose at ``point`` (world, m) with the hand's x axis at ``yaw``."""
@@ -192,7 +186,8 @@ class PandaClothScene:
         qpos = np.asarray(qpos, np.float64)
         if not ok or not np.isfinite(qpos).all():
             return None
-        low, high = self.robot.get_qlimits()[:, 0], self.robot.get_qlimits()[:, 1]
+        limits = self.robot.get_qlimits()
+        low, high = limits[:, 0], limits[:, 1]
         if (qpos[:ARM_JOINTS] < low[:ARM_JOINTS] - 1e-6).any() or (qpos[:ARM_JOINTS] > high[:ARM_JOINTS] + 1e-6).any():
             return None
         self.pinocchio.compute_forward_kinematics(qpos)
