@@ -36,7 +36,13 @@ def _sapien():
     return SapienClothFoldEnv
 
 
-BACKENDS = {"ideal": _ideal, "sapien": _sapien}
+def _hardware():
+    from envs.hardware.client import HardwareFoldEnv
+
+    return HardwareFoldEnv
+
+
+BACKENDS = {"ideal": _ideal, "sapien": _sapien, "hardware": _hardware}
 
 
 def make_env(backend: str = "ideal", **kwargs) -> FoldEnv:

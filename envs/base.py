@@ -187,6 +187,10 @@ class FoldEnv(EnvBase, abc.ABC):
     def _render(self) -> np.ndarray:
         """The current top-down RGB image, uint8 ``[H, W, 3]``."""
 
+    def _fabric_mask(self, pixels: np.ndarray) -> np.ndarray:
+        """The fabric mask of ``pixels``: the colour rule (the hardware client takes the server's)."""
+        return self.fabric_colour.mask(pixels)
+
     @abc.abstractmethod
     def _fabric_state(self) -> dict[str, Any]:
         """A picklable snapshot of the simulator state (copies, not views)."""
@@ -229,7 +233,7 @@ class FoldEnv(EnvBase, abc.ABC):
 
     def _observation(self, status: FoldStatus) -> tuple[TensorDict, bool]:
         pixels = np.ascontiguousarray(self._render())
-        mask = self.fabric_colour.mask(pixels)
+        mask = self._fabric_mask(pixels)
         if self._goal is not None:
             score = self.success_measure.score(pixels, mask, self._goal, self.camera)
             success, iou, mismatch = score.success, score.iou, score.mismatch

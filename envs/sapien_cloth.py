@@ -26,7 +26,7 @@ import math
 import time
 from collections import defaultdict
 from dataclasses import asdict
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -41,6 +41,10 @@ GRASP_RADIUS = 0.016  # m, the fingers' footprint on the towel
 RELEASE_HEIGHT = 0.012  # m above the place point's surface
 SOFT_RESET_HEIGHT = 0.22  # m, the fixed drop height of a soft reset
 TABLE_HALF = 0.30  # m, the table (and the allowed place points) around the workspace centre
+
+
+class _Stopped(Exception):
+    """Raised inside a motion when ``stop_request`` asks the robot to stop."""
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -88,6 +92,8 @@ class SapienClothFoldEnv(FoldEnv):
         self.events: dict[str, int] = defaultdict(int)
         self.recording: list[dict[str, np.ndarray]] | None = None
         self._last_mask: np.ndarray | None = None
+        # polled every simulated frame; when it returns True the running fold stops (FoldStatus.ABORTED)
+        self.stop_request: Callable[[], bool] | None = None
         self.towel.reset_flat()
 
     # ------------------------------------------------------------------ recording
@@ -99,7 +105,10 @@ class SapienClothFoldEnv(FoldEnv):
         frames, self.recording = self.recording or [], None
         return frames
 
-    def _record(self) -> None:
+    def _on_frame(self) -> None:
+        """Called after every simulated frame: stop when asked to (``stop_request``), record when recording."""
+        if self.stop_request is not None and self.stop_request():
+            raise _Stopped
         if self.recording is None:
             return
         self._update_towel_mesh()
@@ -171,7 +180,7 @@ class SapienClothFoldEnv(FoldEnv):
         for i in range(1, frames + 1):
             a = _min_jerk(i / frames)
             self.scene.set_qpos(q_from + (q_to - q_from) * a, gripper)
-            self._record()
+            self._on_frame()
 
     def _carry(self, plan: list[np.ndarray], path: list[np.ndarray], gripper: float, turns=None) -> None:
         """Follow a TCP path with the towel simulated, the grasp moving (and, with ``turns``, pivoting) with the TCP."""
@@ -180,11 +189,11 @@ class SapienClothFoldEnv(FoldEnv):
             t0 = time.perf_counter()
             self.towel.frame(point, None if turns is None else turns[i])
             self._timed("cloth", t0)
-            self._record()
+            self._on_frame()
 
     def _settle(self) -> None:
         t0 = time.perf_counter()
-        self.towel.settle(on_frame=self._record)
+        self.towel.settle(on_frame=self._on_frame)
         self._timed("settle", t0)
 
     def _check_health(self) -> bool:
@@ -283,10 +292,26 @@ class SapienClothFoldEnv(FoldEnv):
                 return FoldStatus.NO_OP
             lift = min(0.2, max(0.03, self.lift_ratio * distance))
             move_time = self.move_time * min(1.6, max(0.7, distance / 0.13) ** 0.5)
-            return self._pick_and_place(point, place, self._grasp_yaw(angle), lift, move_time)
+            try:
+                return self._pick_and_place(point, place, self._grasp_yaw(angle), lift, move_time)
+            except _Stopped:
+                return self._stopped()
         finally:
             self.timings["fold_total"] += time.perf_counter() - t_start
             self.events["folds"] += 1
+
+    def _stopped(self) -> FoldStatus:
+        """The arm stops where it is and lets go; the towel falls and settles, the arm returns."""
+        self.events["aborted"] += 1
+        stop, self.stop_request = self.stop_request, None
+        try:
+            self.towel.release()
+            self.scene.set_qpos(self.scene.qpos, FINGER_OPEN)
+            self._settle()
+            self.scene.set_qpos(self.scene.observation_qpos, FINGER_OPEN)
+        finally:
+            self.stop_request = stop
+        return FoldStatus.ABORTED if self._check_health() else FoldStatus.SIM_UNSTABLE
 
     def _grasp_yaw(self, angle: float) -> float:
         """Hand yaw for a fold direction: fingers across the fold, the equivalent half turn nearest the
@@ -317,11 +342,11 @@ class SapienClothFoldEnv(FoldEnv):
             if plan is not None:
                 self.scene.set_qpos(plan[i], 0.0)
             self.towel.frame(point)
-            self._record()
+            self._on_frame()
         self.towel.release()
         for _ in range(int(round(0.35 / frame_dt))):  # the fall
             self.towel.frame()
-            self._record()
+            self._on_frame()
         self._timed("soft_reset", t0)
         self._settle()
         self.scene.set_qpos(self.scene.observation_qpos, FINGER_OPEN)
@@ -339,7 +364,10 @@ class SapienClothFoldEnv(FoldEnv):
         elif mode is ResetMode.FLAT_JITTERED:
             self.towel.reset_flat(*self._flat_pose(jittered=True))
         elif mode is ResetMode.SOFT:
-            self._soft_reset()
+            try:
+                self._soft_reset()
+            except _Stopped:
+                self._stopped()
             if not self._check_health():
                 self.events["soft_reset_recovered"] += 1
         else:  # pragma: no cover - KEEP never reaches the hook

@@ -20,8 +20,12 @@ class EnvConfig:
     towel_size: float = 0.30
     flat_jitter_deg: float = 2.0
     flat_jitter_m: float = 0.004
+    # backend "hardware" only: the fold server's address (the token comes from FOLDRL_SERVER_TOKEN)
+    server: str = "tcp://127.0.0.1:5555"
 
     def make(self, **kwargs) -> FoldEnv:
+        if self.backend == "hardware":
+            kwargs.setdefault("server", self.server)
         return make_env(
             self.backend,
             resolution=self.resolution,
@@ -67,8 +71,10 @@ class CollectConfig:
         """What the dataset's contents depend on; a resumed run must match it exactly."""
         from foldrl.config import config_to_dict
 
+        env = config_to_dict(self.env)
+        env.pop("server")  # where the robot is reached does not change what it collects
         return {
-            "env": config_to_dict(self.env),
+            "env": env,
             "grid": config_to_dict(self.grid),
             "size": self.size,
             "seed": self.seed,

@@ -28,6 +28,10 @@ def main(argv=None) -> int:
     except (ConfigError, DatasetSettingsError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except ConnectionError as err:  # the hardware backend: the fold server went away or refused
+        print(f"error: {err}", file=sys.stderr)
+        print("every completed fold is saved; run the same command again to resume", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("\ninterrupted: every completed fold is saved; run the same command again to resume", file=sys.stderr)
         return 130

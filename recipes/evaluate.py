@@ -41,12 +41,16 @@ def main(argv=None) -> int:
     except (ConfigError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    env = eval_env(cfg.env, cfg.eval)
-    name = f"{'scaled' if q.scaled else 'noscale'} {cfg.grid.rotations}x{len(cfg.grid.scales)}"
-    policies = {name: lambda goal: GreedyFoldPolicy(q)}
-    if cfg.eval.baselines:
-        policies |= baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed)
-    methods = evaluate_methods(env, policies, cfg.eval)
+    try:
+        env = eval_env(cfg.env, cfg.eval)
+        name = f"{'scaled' if q.scaled else 'noscale'} {cfg.grid.rotations}x{len(cfg.grid.scales)}"
+        policies = {name: lambda goal: GreedyFoldPolicy(q)}
+        if cfg.eval.baselines:
+            policies |= baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed)
+        methods = evaluate_methods(env, policies, cfg.eval)
+    except (ValueError, ConnectionError) as err:  # bad env settings; the hardware backend's server failing
+        print(f"error: {err}", file=sys.stderr)
+        return 3
     header = f"Checkpoint `{cfg.checkpoint}` on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
     print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
     return 0

@@ -19,3 +19,73 @@ def env():
 
 def value(img: np.ndarray) -> np.ndarray:
     return img.max(axis=-1).astype(np.float32) / 255.0
+
+
+# ---------------------------------------------------------------------- fold server processes
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """``python -m envs.hardware.server`` as a real process; ``start`` waits for its 'serving' line."""
+
+    def __init__(self, args: list[str], log: Path, env: dict | None = None) -> None:
+        self.args, self.log, self.env = args, log, env
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, timeout: float = 240.0) -> "ServerProcess":
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        out = open(self.log, "a")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "envs.hardware.server", *self.args], cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
+            env={**os.environ, **(self.env or {})},
+        )
+        start = time.monotonic()
+        while time.monotonic() - start < timeout:
+            if "foldrl fold server: serving" in self.log.read_text():
+                return self
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"fold server exited with {self.proc.returncode}:\n{self.log.read_text()}")
+            time.sleep(0.1)
+        raise TimeoutError(f"fold server did not start within {timeout} s:\n{self.log.read_text()}")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+@pytest.fixture
+def fold_server(tmp_path):
+    """Factory: ``fold_server(*args)`` starts a server on a free loopback port; all are stopped at the end."""
+    started: list[ServerProcess] = []
+
+    def start(*args: str, port: int | None = None, env: dict | None = None, timeout: float = 240.0) -> tuple[ServerProcess, str]:
+        port = port or free_port()
+        server = ServerProcess([*args, f"--port={port}"], tmp_path / f"server_{port}.log", env)
+        started.append(server)
+        server.start(timeout)
+        return server, f"tcp://127.0.0.1:{port}"
+
+    yield start
+    for s in started:
+        s.stop()

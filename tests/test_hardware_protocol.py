@@ -1,0 +1,158 @@
+"""The fold server and client over real loopback sockets (server as a real process, the analytic
+world behind its sim driver so that these run in seconds): specs, folds, refusals, tokens,
+calibration checks, resent requests, abort."""
+
+import json
+import subprocess
+import sys
+
+import msgpack
+import pytest
+import zmq
+from torchrl.envs.utils import check_env_specs
+
+from envs import FoldStatus, fold_action, make_env, reset_request
+from envs.hardware import protocol as P
+from envs.hardware.calibration import Calibration
+from envs.hardware.client import FoldServerClient, FoldServerError
+
+from conftest import RES, ROOT
+
+SIM = ["--driver=sim", "--sim_backend=ideal", f"--resolution={RES}"]
+
+
+def raw_call(address: str, payload: bytes, timeout_ms: int = 5000) -> dict:
+    """Send raw bytes as one REQ message and decode the reply."""
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(address)
+    try:
+        s.send(payload)
+        assert s.poll(timeout_ms), "the server did not answer"
+        return msgpack.unpackb(s.recv(), raw=False)
+    finally:
+        s.close(0)
+
+
+def req(call: str, args=None, **over) -> bytes:
+    m = P.request(call, args)
+    m.update(over)
+    return msgpack.packb(m, use_bin_type=True)
+
+
+def test_client_env_specs_and_fold_match_the_world_behind_the_server(fold_server):
+    server, address = fold_server(*SIM)
+    env = make_env("hardware", resolution=RES, server=address)
+    check_env_specs(env)
+    local = make_env("ideal", resolution=RES, seed=0)
+    action = fold_action(RES / 2, RES * 0.2, 0.0, 0.13)
+    masks = []
+    for e in (env, local):
+        td = e.reset(reset_request("flat"))
+        td["action"] = action
+        out = e.step(td)
+        assert int(out["next", "fold_status"]) == FoldStatus.OK
+        masks.append((td["fabric_mask"].numpy(), out["next", "fabric_mask"].numpy(), out["next", "pixels"].numpy()))
+    (before_hw, after_hw, pix_hw), (before_local, after_local, pix_local) = masks
+    assert (before_hw == before_local).all()
+    # the same fold through the wire as in-process: identical pictures and masks
+    assert (after_hw == after_local).all() and (pix_hw == pix_local).all()
+    assert after_hw.sum() < before_hw.sum()  # folding a flap halves that part of the towel
+    # the fold took the left edge over to the right: the left columns emptied
+    assert before_hw[:, : int(RES * 0.15)].any() and not after_hw[:, : int(RES * 0.15)].any()
+    env.close()
+
+
+def test_bad_input_gets_a_clear_refusal_and_the_server_keeps_serving(fold_server):
+    server, address = fold_server(*SIM)
+    cases = {
+        b"\xc1not msgpack": ("malformed", "msgpack"),
+        msgpack.packb([1, 2, 3]): ("malformed", "map"),
+        msgpack.packb({"x": msgpack.ExtType(5, b"code")}): ("malformed", "extension"),
+        req("status", protocol="other"): ("malformed", "protocol"),
+        req("status", v=2): ("version", "version 2"),
+        req("launch_missiles"): ("unknown_call", "launch_missiles"),
+        req("fold", {"row": 1.0, "col": 2.0, "angle": 0.0}): ("bad_args", "distance"),
+        req("fold", {"row": float("nan"), "col": 2.0, "angle": 0.0, "distance": 0.1}): ("bad_args", "row"),
+        req("fold", {"row": "1", "col": 2.0, "angle": 0.0, "distance": 0.1}): ("bad_args", "row"),
+        req("fold", {"row": 1.0, "col": 2.0, "angle": 0.0, "distance": 0.1, "speed": 9.0}): ("bad_args", "speed"),
+        req("flat_reset", {"jittered": 1}): ("bad_args", "jittered"),
+        req("status", padding=b"x" * (P.MAX_REQUEST_BYTES + 10)): ("too_large", "exceeds"),
+    }
+    for payload, (code, word) in cases.items():
+        reply = raw_call(address, payload)
+        assert reply["ok"] is False, payload[:40]
+        assert reply["error"]["code"] == code, reply
+        assert word in reply["error"]["message"], reply
+    # out-of-workspace and off-image folds are refused with the reason; nothing moved
+    client = FoldServerClient(address)
+    before = P.unpack_image(client.call("observe")["pixels"], (RES, RES, 3))
+    far = client.call("fold", {"row": RES / 2, "col": RES / 2, "angle": 0.0, "distance": 0.34})
+    assert far["status"] == "out_of_workspace" and "safety box" in far["reason"], far
+    off = client.call("fold", {"row": -5.0, "col": 3.0, "angle": 0.0, "distance": 0.1})
+    assert off["status"] == "out_of_workspace" and "outside the" in off["reason"], off
+    after = P.unpack_image(client.call("observe")["pixels"], (RES, RES, 3))
+    assert (before == after).all()
+    # and it still serves
+    status = client.call("status")
+    assert status["driver"] == "sim" and status["resolution"] == RES and not status["busy"]
+    assert server.proc.poll() is None
+    client.close()
+
+
+def test_a_token_is_required_when_set_and_for_non_loopback_binds(fold_server, tmp_path):
+    token_file = tmp_path / "token"
+    token_file.write_text("s3cret-token\n")
+    server, address = fold_server(*SIM, f"--token_file={token_file}")
+    assert raw_call(address, req("status"))["error"]["code"] == "auth"
+    wrong = raw_call(address, req("status", token="guess"))
+    assert wrong["error"]["code"] == "auth" and "wrong token" in wrong["error"]["message"]
+    assert raw_call(address, req("status", token="s3cret-token"))["ok"] is True
+    with pytest.raises(FoldServerError, match="auth"):
+        make_env("hardware", resolution=RES, server=address, token="guess")
+    env = make_env("hardware", resolution=RES, server=address, token="s3cret-token")
+    assert env.reset(reset_request("flat"))["fabric_mask"].any()
+    env.close()
+    # binding beyond loopback without a token is refused at start
+    run = subprocess.run(
+        [sys.executable, "-m", "envs.hardware.server", *SIM, "--bind=0.0.0.0", "--port=1"], cwd=ROOT,
+        capture_output=True, text=True, timeout=120, env={k: v for k, v in __import__("os").environ.items() if k != "FOLDRL_SERVER_TOKEN"},
+    )
+    assert run.returncode == 2 and "token" in run.stderr, run.stderr
+
+
+def test_client_and_server_refuse_a_calibration_for_another_image_size(fold_server, tmp_path):
+    from envs.camera import CameraModel
+
+    calib = Calibration.exact(CameraModel(resolution=100)).save(tmp_path / "calib100.json")
+    run = subprocess.run(
+        [sys.executable, "-m", "envs.hardware.server", *SIM, f"--calibration={calib}", "--port=1"], cwd=ROOT,
+        capture_output=True, text=True, timeout=120,
+    )
+    assert run.returncode == 2 and "100x100" in run.stderr and f"{RES}x{RES}" in run.stderr, run.stderr
+    _, address = fold_server(*SIM)
+    with pytest.raises(ValueError, match=rf"calibrated for {RES}x{RES}.*configured for 100x100"):
+        make_env("hardware", resolution=100, server=address)
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"format": "foldrl-calibration", "version": 1, "frame_shape": [64, 64]}))
+    run = subprocess.run(
+        [sys.executable, "-m", "envs.hardware.server", *SIM, f"--calibration={broken}", "--port=1"], cwd=ROOT,
+        capture_output=True, text=True, timeout=120,
+    )
+    assert run.returncode == 2 and "broken.json" in run.stderr, run.stderr
+
+
+def test_a_resent_fold_is_answered_from_the_record_not_run_twice(fold_server):
+    _, address = fold_server(*SIM)
+    client = FoldServerClient(address)
+    client.call("flat_reset", {"jittered": False})
+    client.call("observe")
+    fold = P.request("fold", {"row": RES / 2, "col": RES * 0.2, "angle": 0.0, "distance": 0.13})
+    first = raw_call(address, P.encode(fold))
+    image_once = P.unpack_image(client.call("observe")["pixels"], (RES, RES, 3))
+    again = raw_call(address, P.encode(fold))  # the same id, as after a timeout
+    assert again == first and first["result"]["status"] == "ok"
+    image_after = P.unpack_image(client.call("observe")["pixels"], (RES, RES, 3))
+    assert (image_once == image_after).all()  # a second fold of the same flap would have changed it
+    client.close()
