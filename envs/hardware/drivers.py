@@ -250,9 +250,17 @@ class FrankyDriver(Driver):
         while not self.robot.join_motion(0.02):
             if self.stop_requested:
                 self.robot.stop()
+                self._wait_until_still()
                 raise _Abort
         if self.stop_requested:
             raise _Abort
+
+    def _wait_until_still(self) -> None:
+        """Let a stopped or failed motion end (the next one may be of another type only then)."""
+        try:
+            self.robot.join_motion(5.0)
+        except Exception:  # a stopped motion reports its preemption ("Move command preempted"): it has ended
+            pass
 
     def _to(self, point, yaw: float) -> None:
         self._run(self.franky.CartesianMotion(self._pose(point, yaw), self.franky.ReferenceType.Absolute))
@@ -275,16 +283,21 @@ class FrankyDriver(Driver):
         self._run(self.franky.JointMotion(self.observation_joints))
 
     def _guarded(self, body: Callable[[], Outcome]) -> Outcome:
+        errors = tuple(getattr(self.franky, n) for n in (
+            "Exception", "InvalidMotionTypeException", "MotionReuseException", "ReactionRecursionException", "GripperException",
+        ))
         try:
+            self._wait_until_still()
             if self.robot.has_errors:
                 self.robot.recover_from_errors()
             return body()
         except _Abort:
             return "aborted", "stopped by an abort request"
-        except self.franky.Exception as err:  # control, command, network errors of libfranka
+        except errors as err:  # libfranka's control, command, network errors; franky's motion and gripper errors
+            self._wait_until_still()
             try:
                 self.robot.recover_from_errors()
-            except self.franky.Exception:
+            except errors:
                 pass
             return "robot_error", f"{type(err).__name__}: {err}"
 
