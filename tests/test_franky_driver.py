@@ -10,11 +10,13 @@ simulator's controller, not an independent measurement.
 """
 
 import importlib.util
+import math
 import subprocess
 import sys
 import threading
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -28,24 +30,69 @@ TABLE_Z = 0.10  # a virtual table top in franky-sim's world (it has none)
 
 
 @pytest.fixture(scope="module")
-def driver(tmp_path_factory):
+def franky_sim(tmp_path_factory):
+    """franky-sim on loopback (TCP 1337/1338; one client at a time)."""
     log = tmp_path_factory.mktemp("franky") / "franky_sim.log"
     with open(log, "w") as out:
         sim = subprocess.Popen(
             [sys.executable, "-c", "import sys; from franky_sim.run_server import main; sys.exit(main())",
-             "-s", "mujoco", "--hostname", "127.0.0.1"], stdout=out, stderr=subprocess.STDOUT)
+             "-s", "mujoco", "--hostname", "127.0.0.1"],
+            stdout=out, stderr=subprocess.STDOUT,
+        )
     try:
         deadline = time.monotonic() + 120
         while "Connect to the server" not in log.read_text():
             assert sim.poll() is None, log.read_text()
             assert time.monotonic() < deadline, log.read_text()
             time.sleep(0.2)
-        d = FrankyDriver("127.0.0.1", table_z=TABLE_Z, dynamics=0.5, realtime_ignore=True)
-        yield d
-        d.close()
+        yield sim
     finally:
         sim.terminate()
         sim.wait(20)
+
+
+@pytest.fixture(scope="module")
+def driver(franky_sim):
+    d = FrankyDriver("127.0.0.1", table_z=TABLE_Z, dynamics=0.5, realtime_ignore=True)
+    yield d
+    d.close()
+
+
+def test_a_fold_from_the_client_env_through_the_server_moves_the_franky_sim_arm(franky_sim, fold_server, tmp_path):
+    """Client env -> fold server (franky driver, a still picture as its camera) -> franky-sim."""
+    from envs import FoldStatus, fold_action, make_env, reset_request
+    from envs.camera import CameraModel
+    from envs.hardware.calibration import Calibration
+
+    res = 64
+    picture = make_env("ideal", resolution=res).reset(reset_request("flat"))["pixels"].numpy()
+    image = tmp_path / "towel.png"
+    cv2.imwrite(str(image), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    exact = Calibration.exact(CameraModel(resolution=res))
+    cal = Calibration(**{**exact.__dict__, "workspace_centre": (0.45, 0.0), "table_z": TABLE_Z, "created": exact.created})
+    cal.homography = (np.array([[1, 0, 0.45], [0, 1, 0], [0, 0, 1]]) @ np.asarray(exact.homography)).tolist()
+    cal_file = cal.save(tmp_path / "calibration.json")
+    server, address = fold_server(
+        "--driver=franky", "--robot=127.0.0.1", "--realtime_ignore", "--dynamics=0.5", f"--camera=image:{image}",
+        f"--calibration={cal_file}", f"--resolution={res}",
+    )
+    env = make_env("hardware", resolution=res, server=address)
+    with pytest.raises(RuntimeError, match="flat_jittered reset failed on the robot: aborted: .*--operator=console"):
+        env.reset()  # the default reset is flat: the server was started without an operator
+    td = env.reset(reset_request("keep"))  # the arm goes to the observation pose, the picture is taken
+    assert (td["pixels"].numpy() == picture).all() and td["fabric_mask"].any()
+    td["action"] = fold_action(res / 2, res * 0.15, 0.0, 0.13)
+    out = env.step(td)
+    assert int(out["next", "fold_status"]) == FoldStatus.OK, env.last_fold
+    assert env.last_fold["seconds"] > 1.0  # the arm really moved: approach, descent, carry, release, home
+    health = env.client.call("status")["health"]
+    assert health["last_contact_z"] == pytest.approx(TABLE_Z - 0.01, abs=0.003)  # franky-sim: no contact force
+    td["action"] = fold_action(res / 2, res * 0.15, math.pi, 0.2)  # off the workspace's far side
+    out = env.step(td)
+    assert int(out["next", "fold_status"]) == FoldStatus.OUT_OF_WORKSPACE
+    assert "safety box" in env.last_fold["reason"] and env.last_fold["seconds"] < 0.5
+    env.close()
+    server.stop()  # frees franky-sim for the driver tests below (one client at a time)
 
 
 class Track:

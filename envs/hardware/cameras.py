@@ -4,6 +4,8 @@
 * :class:`OpenCVCamera` -- any ``cv2.VideoCapture`` source (a device index or a stream address).
 * :class:`RealSenseCamera` -- an Intel RealSense colour stream through ``pyrealsense2`` (installed
   separately: ``pip install pyrealsense2``).
+* :class:`ImageFileCamera` -- a picture file, read at every capture: for dry runs of a driver's
+  motions with no camera (the picture never changes with the folds).
 
 ``frame_shape`` is fixed when the camera opens; the server refuses a calibration made for another.
 """
@@ -14,7 +16,7 @@ import abc
 
 import numpy as np
 
-__all__ = ["Camera", "CameraError", "SimCamera", "OpenCVCamera", "RealSenseCamera", "make_camera"]
+__all__ = ["Camera", "CameraError", "SimCamera", "OpenCVCamera", "RealSenseCamera", "ImageFileCamera", "make_camera"]
 
 
 class CameraError(RuntimeError):
@@ -114,8 +116,25 @@ class RealSenseCamera(Camera):
         self.pipeline.stop()
 
 
+class ImageFileCamera(Camera):
+    name = "image"
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.frame_shape = self.capture().shape[:2]
+
+    def capture(self) -> np.ndarray:
+        import cv2
+
+        bgr = cv2.imread(self.path, cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise CameraError(f"cannot read the picture {self.path!r}")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def make_camera(spec: str, driver=None) -> Camera:
-    """``sim`` | ``opencv:<index or address>[:<width>x<height>]`` | ``realsense[:<width>x<height>]``."""
+    """``sim`` | ``opencv:<index or address>[:<width>x<height>]`` | ``realsense[:<width>x<height>]`` |
+    ``image:<file>``."""
     kind, _, rest = spec.partition(":")
     if kind == "sim":
         if driver is None or not hasattr(driver, "image"):
@@ -128,4 +147,6 @@ def make_camera(spec: str, driver=None) -> Camera:
     if kind == "realsense":
         w, _, h = rest.partition("x")
         return RealSenseCamera(int(w or 640), int(h or 480))
-    raise ValueError(f"unknown camera {spec!r}; use sim, opencv:<index>[:WxH] or realsense[:WxH]")
+    if kind == "image":
+        return ImageFileCamera(rest)
+    raise ValueError(f"unknown camera {spec!r}; use sim, opencv:<index>[:WxH], realsense[:WxH] or image:<file>")

@@ -303,7 +303,7 @@ def main(argv=None) -> int:
     ap.add_argument("--safety", default="", help="safety box JSON (x, y, z [min, max] in the base frame); default: around the calibration")
     ap.add_argument("--resolution", type=int, default=200, help="observation size in pixels (must match the calibration)")
     ap.add_argument("--workspace_size", type=float, default=0.33)
-    ap.add_argument("--camera", default="", help="sim | opencv:<index>[:WxH] | realsense[:WxH] (default: sim for --driver=sim)")
+    ap.add_argument("--camera", default="", help="sim | opencv:<index>[:WxH] | realsense[:WxH] | image:<file> (default: sim for --driver=sim)")
     ap.add_argument("--sim_backend", default="sapien", help="sim driver: the envs backend behind the server (sapien, ideal)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--robot", default="", help="franky driver: the robot's FCI address")
@@ -316,6 +316,9 @@ def main(argv=None) -> int:
         server = _build(args)
     except (ValueError, CalibrationError, OSError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except Exception as err:  # a robot or camera that cannot be opened (franky's and the cameras' own errors)
+        print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, lambda *_: server.shutdown())
     signal.signal(signal.SIGINT, lambda *_: server.shutdown())
@@ -337,7 +340,7 @@ def _build(args) -> FoldServer:
         if not args.calibration:
             raise ValueError("--driver=franky needs --calibration=<file> (python -m envs.hardware.calibrate)")
         if not args.camera:
-            raise ValueError("--driver=franky needs --camera=opencv:<index> or realsense")
+            raise ValueError("--driver=franky needs --camera=opencv:<index>, realsense or image:<file>")
         calibration = Calibration.load(args.calibration)
         from envs.hardware.drivers import FrankyDriver, console_operator
 
