@@ -107,6 +107,7 @@ class FoldEnv(EnvBase, abc.ABC):
     """Base class of the fold backends. Subclasses implement the five ``_fabric_*``/``_render`` hooks."""
 
     backend_name: ClassVar[str] = "abstract"
+    saves_state: ClassVar[bool] = True  # get_state/set_state work (not on a real robot)
 
     def __init__(
         self,

@@ -176,7 +176,7 @@ class GoalResult:
     program: FoldProgram
     pixels: np.ndarray  # final RGB image: the goal image
     fabric_mask: np.ndarray
-    state: dict[str, Any]  # env.get_state() after the last fold
+    state: dict[str, Any] | None  # env.get_state() after the last fold; None where the env has none (hardware)
     frames: list[np.ndarray] = field(default_factory=list)  # image before each fold and after the last
     actions: list[torch.Tensor] = field(default_factory=list)
     statuses: list[FoldStatus] = field(default_factory=list)
@@ -201,7 +201,7 @@ def run_program(
         result.frames.append(td["pixels"].numpy())
     result.pixels = td["pixels"].numpy()
     result.fabric_mask = td["fabric_mask"].numpy()
-    result.state = env.get_state()
+    result.state = env.get_state() if env.saves_state else None
     result.final = td
     return result
 

@@ -156,3 +156,33 @@ def test_a_resent_fold_is_answered_from_the_record_not_run_twice(fold_server):
     image_after = P.unpack_image(client.call("observe")["pixels"], (RES, RES, 3))
     assert (image_once == image_after).all()  # a second fold of the same flap would have changed it
     client.close()
+
+
+def test_the_recipes_run_unchanged_on_the_hardware_backend(fold_server, tmp_path):
+    """collect -> train -> evaluate (recipes/dqn_scaled.py, tiny preset) and recipes/evaluate.py, every
+    fold and picture through the server."""
+    _, address = fold_server(*SIM)
+    out, data = tmp_path / "run", tmp_path / "data"
+    hw = ["--collect.env.backend=hardware", f"--collect.env.server={address}", f"--collect.env.resolution={RES}"]
+    quiet = ["--collect.progress=false", "--train.progress=false", "--eval.progress=false"]
+    env = {**__import__("os").environ, "WANDB_MODE": "disabled"}
+    run = subprocess.run([sys.executable, "recipes/dqn_scaled.py", "--preset=tiny", *hw, f"--out={out}", f"--collect.out={data}", *quiet],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    assert run.returncode == 0, run.stderr
+    assert "Backend `hardware`" in (out / "results.md").read_text()
+    assert json.loads((data / "metadata.json").read_text())["transitions"] == 40
+    ev = subprocess.run(
+        [sys.executable, "recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.backend=hardware",
+         f"--env.server={address}", f"--env.resolution={RES}", "--eval.trials=1", "--eval.max_folds=1", "--eval.goals=triangle",
+         f"--out={tmp_path / 'ev'}", "--eval.progress=false"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, env=env,
+    )
+    assert ev.returncode == 0, ev.stderr
+    assert "on `hardware`" in ev.stdout and "| triangle |" in ev.stdout
+    # a server that is gone: a clear error, not a traceback
+    gone = subprocess.run(
+        [sys.executable, "recipes/collect.py", "--env.backend=hardware", "--env.server=tcp://127.0.0.1:1",
+         f"--env.resolution={RES}", "--size=3", f"--out={tmp_path / 'gone'}", "--progress=false"],
+        cwd=ROOT, capture_output=True, text=True, timeout=200, env=env,
+    )
+    assert gone.returncode == 3 and "no answer from the fold server at tcp://127.0.0.1:1" in gone.stderr, gone.stderr

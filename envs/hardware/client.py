@@ -203,6 +203,7 @@ class HardwareFoldEnv(FoldEnv):
     ignored. ``get_state``/``set_state`` are not available: a real towel cannot be restored."""
 
     backend_name = "hardware"
+    saves_state = False
 
     def __init__(
         self,
