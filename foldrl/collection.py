@@ -10,6 +10,8 @@ transitions already collected), starting with a soft reset.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import time
 from dataclasses import dataclass
@@ -48,11 +50,29 @@ def _make_env(cfg: CollectConfig, seed: int):
     return cfg.env.make(default_reset=ResetMode.SOFT, max_folds=cfg.soft_reset_every, seed=seed)
 
 
+@contextlib.contextmanager
+def _exclusive(path: Path):
+    """One collecting process per dataset (parallel sweep runs sharing it wait for each other)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def collect(cfg: CollectConfig) -> CollectResult:
     if cfg.size < 1 or cfg.soft_reset_every < 1 or cfg.workers < 1:
         raise ValueError(
             f"size, soft_reset_every and workers must be >= 1, got {cfg.size}, {cfg.soft_reset_every}, {cfg.workers}"
         )
+    out = Path(cfg.output_dir())
+    with _exclusive(out.parent / f".{out.name}.lock"):
+        return _collect(cfg)
+
+
+def _collect(cfg: CollectConfig) -> CollectResult:
     dataset = FoldDataset.open_or_create(cfg.output_dir(), cfg.dataset_settings())
     start = time.time()
     done_before = len(dataset)

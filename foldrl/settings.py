@@ -65,7 +65,16 @@ class CollectConfig:
     progress: bool = True
 
     def output_dir(self) -> str:
-        return self.out or f"data/random_{self.env.backend}_{self.env.resolution}px"
+        """``out``, else ``data/random_<backend>_<resolution>px``, with ``_<rotations>x<scales>`` for
+        another grid than the paper's (the random policy folds in the grid's bins)."""
+        if self.out:
+            return self.out
+        g = self.grid
+        paper = GridConfig()
+        suffix = "" if (g.rotations, tuple(g.scales), g.unit_distance) == (paper.rotations, tuple(paper.scales), paper.unit_distance) else (
+            f"_{g.rotations}x{'-'.join(f'{s:g}' for s in g.scales)}" + ("" if g.unit_distance == paper.unit_distance else f"_u{g.unit_distance:g}")
+        )
+        return f"data/random_{self.env.backend}_{self.env.resolution}px{suffix}"
 
     def dataset_settings(self) -> dict:
         """What the dataset's contents depend on; a resumed run must match it exactly."""

@@ -93,7 +93,8 @@ def _atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def train(cfg: TrainConfig) -> TrainResult:
+def train(cfg: TrainConfig, run=None) -> TrainResult:
+    """Train (or resume) offline. ``run``: a wandb run to log into (an experiment's); by default its own."""
     if not cfg.dataset:
         raise ValueError("TrainConfig.dataset is required: the directory of a collected fold dataset")
     if cfg.batch_size < 1 or cfg.steps < 1 or cfg.target_update < 1 or cfg.checkpoint_every < 1:
@@ -159,10 +160,12 @@ def train(cfg: TrainConfig) -> TrainResult:
 
     import wandb
 
-    run = wandb.init(
-        project=cfg.wandb_project, dir=str(out), config={**config_to_dict(cfg), "dataset_settings": settings},
-        mode=os.environ.get("WANDB_MODE", "offline"), reinit="finish_previous",
-    )
+    own_run = run is None
+    if own_run:
+        run = wandb.init(
+            project=cfg.wandb_project, dir=str(out), config={**config_to_dict(cfg), "dataset_settings": settings},
+            mode=os.environ.get("WANDB_MODE", "offline"), reinit="finish_previous",
+        )
     csv_path = out / "losses.csv"
     header = "step,loss,q_taken,target,used\n"
     if step == 0 or not csv_path.exists():
@@ -199,7 +202,8 @@ def train(cfg: TrainConfig) -> TrainResult:
         bar.close()
         losses_csv.close()
         save()
-        run.finish()
+        if own_run:
+            run.finish()
     (out / "train_summary.json").write_text(
         json.dumps({"steps": step, "stopped_early": stopped_early, "final_mean_loss": sum(recent) / max(1, len(recent)),
                     "seconds_this_session": time.time() - start, "steps_this_session": step - done_before}, indent=2)

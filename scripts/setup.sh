@@ -66,10 +66,14 @@ fi
 
 # ---------------------------------------------------------------- 3. the project and its pins
 stamp=.venv/.foldrl-installed
-want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   say "installing foldrl and its pinned dependencies into .venv (first time: ~2 min)"
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e ".[test]"
+  # wandb's sweep logic (`sweeps`, what `wandb[sweeps]` brings) declares numpy<2, which torch, SAPIEN
+  # and Newton here cannot use; its own dependencies are pinned in pyproject.toml and it is installed
+  # without its numpy pin. tests/test_sweeps.py runs the parts used (schema, grid, bayes) on numpy 2.
+  .venv/bin/python -m pip install -q --no-deps "sweeps==0.3.0"
   echo "$want" > "$stamp"
 fi

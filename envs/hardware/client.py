@@ -127,6 +127,13 @@ class FoldServerClient:
     # ------------------------------------------------------------------ calls
     def call(self, call: str, args: dict[str, Any] | None = None) -> dict[str, Any]:
         """One request -> its ``result``; raises :class:`FoldServerError` for a refusal."""
+        try:
+            return self._call(call, args)
+        except (ConnectionError, P.ProtocolError):
+            self._drop()  # a REQ socket left waiting for a reply cannot send again
+            raise
+
+    def _call(self, call: str, args: dict[str, Any] | None) -> dict[str, Any]:
         message = P.request(call, args, token=self.token)
         motion = call in P.MOTION_CALLS
         budget = self.motion_timeout_s if motion else self.timeout_s

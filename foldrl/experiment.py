@@ -1,0 +1,154 @@
+"""One experiment = one method, one setting, one set of metrics: the unit that sweeps vary.
+
+``run_experiment(cfg)``:
+1. collects (or reuses, or resumes) the random dataset ``collect.out``. Its grid is the training
+   grid, as in the paper: the random policy folds in the training bins. Parallel runs that share a
+   dataset wait for each other on a file lock.
+2. trains ``method`` on it (``scaled`` / ``noscale``; resumable checkpoint under ``out/train``), or
+   nothing for the baselines (``random``, the data-collection policy; ``oracle``, the goal's program).
+3. evaluates it under the protocol on the test-time grid ``test_grid``. ``rotations=0`` means the
+   training grid. The no-scale ablation is evaluated on its trained distances only.
+4. writes ``out/metrics.json``, ``results.md`` / ``.csv`` and ``iou_curves.png``, and logs the
+   metrics to wandb.
+
+The metrics:
+- ``success_rate``: the mean over goals of successes / trials (the sweeps' metric);
+- ``success/<goal>``;
+- ``iou_curve``: the mean IoU after k folds;
+- ``train_steps``.
+
+Settings come from the command line (``--key=value``, as ``wandb agent`` passes ``${args}``) and,
+under a wandb sweep agent, from ``wandb.config`` too. wandb runs offline unless ``WANDB_MODE`` says
+otherwise; offline runs can be uploaded later with ``wandb sync``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from foldrl.collection import collect
+from foldrl.config import apply_overrides, config_to_dict
+from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
+from foldrl.policies import GreedyFoldPolicy
+from foldrl.settings import CollectConfig, GridConfig
+from foldrl.training import TrainConfig, load_q, train
+
+__all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS"]
+
+METHODS = ("scaled", "noscale", "random", "oracle")
+
+
+@dataclass
+class ExperimentConfig:
+    method: str = "scaled"  # scaled | noscale | random | oracle
+    collect: CollectConfig = field(default_factory=CollectConfig)  # the dataset; its grid is the training grid
+    train: TrainConfig = field(default_factory=TrainConfig)
+    test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # rotations 0: the training grid
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False, baselines=False, ablation=False))
+    out: str = ""  # default runs/experiments/<method>_<backend>_<resolution>px_<rotations>x<scales>
+
+
+EXPERIMENT_PRESETS = {
+    "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "train.early_stop_loss": 0.05},
+    "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0},
+    "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
+             "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
+}
+
+
+def flat_config(cfg) -> dict:
+    """``{"collect.env.backend": "ideal", ...}``: the dotted keys the command line and sweeps use."""
+    out = {}
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            else:
+                out[f"{prefix}{k}"] = v
+
+    walk(config_to_dict(cfg), "")
+    return out
+
+
+def _sweep_overrides(run, cfg) -> ExperimentConfig:
+    """Values a wandb sweep put into ``wandb.config`` that name settings of ``cfg`` (they win)."""
+    known = flat_config(cfg)
+    given = {k: v for k, v in dict(run.config).items() if k in known and v != known[k]}
+    if not given:
+        return cfg
+    return apply_overrides(cfg, {k: ",".join(map(str, v)) if isinstance(v, (list, tuple)) else v for k, v in given.items()})
+
+
+def default_out(cfg: ExperimentConfig) -> str:
+    g = cfg.collect.grid
+    return f"runs/experiments/{cfg.method}_{cfg.collect.env.backend}_{cfg.collect.env.resolution}px_{g.rotations}x{len(g.scales)}"
+
+
+def run_experiment(cfg: ExperimentConfig) -> dict:
+    import wandb
+
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown method {cfg.method!r}; choose from {METHODS}")
+    start = time.time()
+    out = Path(cfg.out or default_out(cfg))
+    out.mkdir(parents=True, exist_ok=True)
+    run = wandb.init(project=cfg.train.wandb_project, config=flat_config(cfg), mode=os.environ.get("WANDB_MODE", "offline"),
+                     dir=str(out), reinit="finish_previous")
+    try:
+        cfg = _sweep_overrides(run, cfg)
+        if not cfg.out and Path(default_out(cfg)) != out:  # the sweep changed the settings the folder is named by
+            out = Path(default_out(cfg))
+            out.mkdir(parents=True, exist_ok=True)
+        run.config.update(flat_config(cfg), allow_val_change=True)
+        (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
+        data = collect(cfg.collect)
+        train_grid = cfg.collect.grid.make()
+        test_grid = cfg.test_grid.make() if cfg.test_grid.rotations else train_grid
+        env = eval_env(cfg.collect.env, cfg.eval)
+        steps = 0
+        if cfg.method in ("scaled", "noscale"):
+            train_cfg = TrainConfig(**{**config_to_dict(cfg.train), "method": cfg.method, "dataset": str(data.path),
+                                       "out": str(out / "train")})
+            result = train(train_cfg, run=run)
+            steps = result.steps
+            q = load_q(out / "train" / "checkpoint.pt", fast=cfg.train.fast)
+            if test_grid.as_dict() != train_grid.as_dict():
+                q = q.with_grid(test_grid)  # the no-scale ablation refuses distances it was not trained on
+            policies = {cfg.method: lambda goal: GreedyFoldPolicy(q)}
+        else:
+            policies = baseline_policies(env, train_grid, cfg.collect.centre_bias, cfg.eval.seed,
+                                         random=cfg.method == "random", oracle=cfg.method == "oracle")
+        methods = evaluate_methods(env, policies, cfg.eval)
+        env.close()
+        header = (f"`{cfg.method}` on `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; train grid "
+                  f"{train_grid.rotations}x{len(train_grid.scales)}, test grid {test_grid.rotations}x{len(test_grid.scales)}; "
+                  f"{data.transitions} random folds; {steps} training steps; {cfg.eval.trials} trials per goal.")
+        table = write_report(methods, out, header)
+        res = methods[cfg.method]
+        trials = cfg.eval.trials
+        longest = max(len(t) for ev in res.values() for t in ev.iou)
+        padded = [t + [t[-1]] * (longest - len(t)) for ev in res.values() for t in ev.iou]  # a success ends a trial
+        metrics = {
+            "success_rate": float(np.mean([ev.success_count / trials for ev in res.values()])),
+            **{f"success/{g}": ev.success_count for g, ev in res.items()},
+            "trials": trials,
+            "iou_curve": [float(v) for v in np.mean(padded, axis=0)],
+            "iou_curves": {g: [float(v) for v in np.mean([t + [t[-1]] * (longest - len(t)) for t in ev.iou], axis=0)]
+                           for g, ev in res.items()},
+            "train_steps": steps,
+            "seconds": time.time() - start,
+        }
+        run.log({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+        run.summary.update({k: v for k, v in metrics.items() if k != "iou_curves"})
+        (out / "metrics.json").write_text(json.dumps({"config": flat_config(cfg), "metrics": metrics}, indent=2))
+        print(header + "\n\n" + table + f"\n\nsuccess_rate {metrics['success_rate']:.3f}; wrote {out} in {metrics['seconds']:.0f} s")
+        return metrics
+    finally:
+        run.finish()

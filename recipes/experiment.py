@@ -1,0 +1,41 @@
+"""One method, one setting, its metrics: the program the sweeps in sweeps/*.yaml run.
+
+    python recipes/experiment.py --method=scaled --preset=cpu
+    python recipes/experiment.py --method=noscale --collect.grid.rotations=16 --test_grid.rotations=16
+    python recipes/experiment.py --method=random --eval.goals=triangle,small_inward
+    python recipes/experiment.py --help
+
+Collects (or reuses) the dataset, trains (scaled / noscale) or not (random / oracle), evaluates,
+writes ``out/metrics.json`` and logs ``success_rate`` (the sweeps' metric) to wandb (offline unless
+WANDB_MODE says otherwise). Under ``wandb agent`` the sweep's values arrive as ``--key=value``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from foldrl.config import ConfigError, parse_config
+from foldrl.dataset import DatasetSettingsError
+from foldrl.experiment import EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
+
+
+def main(argv=None) -> int:
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    try:
+        cfg = parse_config(ExperimentConfig(), argv, EXPERIMENT_PRESETS, prog="recipes/experiment.py")
+        run_experiment(cfg)
+    except (ConfigError, DatasetSettingsError, FileExistsError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except ConnectionError as err:
+        print(f"error: {err}\nthe dataset and the last checkpoint are saved; run the same command to resume", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("\ninterrupted: the dataset and the last checkpoint are saved; run the same command to resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

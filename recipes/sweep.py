@@ -1,0 +1,60 @@
+"""Run a wandb sweep YAML locally, without a wandb server; resumable.
+
+    python recipes/sweep.py --sweep=sweeps/methods.yaml --parallel=2           # -> runs/sweeps/methods/
+    python recipes/sweep.py --sweep=sweeps/bins.yaml --extra=--preset=tiny     # extra args for every run
+    python recipes/sweep.py --sweep=sweeps/x.yaml --run_cap=20                 # random/bayes sweeps
+    python recipes/report_sweep.py --results=runs/sweeps/methods/results.jsonl # the table and plots
+
+Every run is its own process (WANDB_MODE=offline: upload later with `wandb sync <run dir>/wandb/offline-run-*`),
+recorded in <out>/results.jsonl as it ends. Interrupt or kill it and run the same command again:
+finished runs are not run again. With a wandb account use wandb itself instead:
+`wandb sweep sweeps/methods.yaml`, then `wandb agent <entity/project/sweep_id>` on each machine.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from foldrl.config import ConfigError, parse_config
+from foldrl.sweep_runner import LocalSweep, SweepError
+
+
+@dataclass
+class SweepConfig:
+    sweep: str = ""  # the wandb sweep YAML
+    out: str = ""  # default runs/sweeps/<yaml name>
+    parallel: int = 1  # runs at a time (their threads share the cores)
+    run_cap: int = 0  # random/bayes: how many runs (0: the YAML's run_cap)
+    extra: str = ""  # arguments appended to every run's command, e.g. "--preset=tiny --eval.trials=2"
+    retry_failed: bool = True  # run failed runs again
+    wandb_mode: str = "offline"  # offline | disabled
+    progress: bool = True
+
+
+def main(argv=None) -> int:
+    try:
+        cfg = parse_config(SweepConfig(), argv, prog="recipes/sweep.py")
+        if not cfg.sweep:
+            raise ConfigError("--sweep=<sweeps/x.yaml> is required")
+        if cfg.wandb_mode not in ("offline", "disabled"):
+            raise ConfigError(f"wandb_mode must be offline or disabled here (online: use wandb agent), got {cfg.wandb_mode!r}")
+        out = cfg.out or f"runs/sweeps/{Path(cfg.sweep).stem}"
+        sweep = LocalSweep(cfg.sweep, out, parallel=cfg.parallel, run_cap=cfg.run_cap or None, extra_args=tuple(shlex.split(cfg.extra)),
+                           retry_failed=cfg.retry_failed, wandb_mode=cfg.wandb_mode, progress=cfg.progress)
+        records = sweep.run()
+    except (ConfigError, SweepError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted: finished runs are recorded; run the same command again to go on", file=sys.stderr)
+        return 130
+    states = [r["state"] for r in records.values()]
+    print(f"sweep {out}: {states.count('finished')} finished, {states.count('failed')} failed; results {out}/results.jsonl")
+    return 0 if "failed" not in states else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
