@@ -107,3 +107,26 @@ def test_calibration_refusals(tmp_path):
     limits = SafetyLimits.around(cal)
     assert limits.check(np.array([[0.0, 0.0, 0.05]])) is None
     assert "z=-0.020" in limits.check(np.array([[0.0, 0.0, -0.02]]))
+
+
+def test_the_opencv_camera_reads_rgb_frames_of_a_fixed_size(tmp_path):
+    """OpenCVCamera on a real VideoCapture source (a video file stands in for the device)."""
+    from envs.hardware.cameras import CameraError, make_camera
+
+    video = tmp_path / "cam.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (80, 60))
+    for _ in range(12):
+        writer.write(np.dstack([np.zeros((60, 80), np.uint8), np.zeros((60, 80), np.uint8), np.full((60, 80), 220, np.uint8)]))  # BGR red
+    writer.release()
+    cam = make_camera(f"opencv:{video}")
+    assert cam.frame_shape == (60, 80)
+    frame = cam.capture()
+    assert frame.shape == (60, 80, 3) and frame[..., 0].mean() > 180 and frame[..., 2].mean() < 40  # RGB order
+    cam.close()
+    with pytest.raises(CameraError, match="could not open"):
+        make_camera(f"opencv:{tmp_path / 'missing.avi'}")
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        with pytest.raises(CameraError, match="pip install pyrealsense2"):
+            make_camera("realsense")
