@@ -179,6 +179,7 @@ def _plot_iou(records: list[dict], varied: set[str], path: Path) -> bool:
         n = max(len(c) for c in cs)
         c = np.mean([list(c) + [c[-1]] * (n - len(c)) for c in cs], axis=0)
         ax.plot(range(n), c, marker="o", label=f"{name} ({len(cs)} runs)")
+    ax.set_xticks(range(max(len(c) for cs in curves.values() for c in cs)))
     ax.set_xlabel("folds")
     ax.set_ylabel("IoU with the goal (mean over goals and trials)")
     ax.legend(fontsize=7)
