@@ -79,10 +79,12 @@ def _grid(tmp_path, methods) -> Path:
 
 
 def _runner(sweep: Path, out: Path, **popen) -> subprocess.Popen:
+    # wandb disabled here: this test is about the runner. Two wandb-core services starting at once were
+    # seen to hang on this machine; offline logging is tested on one process below.
     extra = "--preset=tiny --train.steps=4 --collect.progress=false --train.progress=false --eval.progress=false"
     return subprocess.Popen(
         [sys.executable, "recipes/sweep.py", f"--sweep={sweep}", f"--out={out}", "--parallel=2", f"--extra={extra}",
-         "--progress=false"],
+         "--progress=false", "--wandb_mode=disabled"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "WANDB_MODE": "offline"}, **popen,
     )
 
@@ -118,7 +120,6 @@ def test_offline_runner_grid_end_to_end_kill_resume_and_report(tmp_path):
         if r["state"] == "finished":
             m = r["metrics"]
             assert 0.0 <= m["success_rate"] <= 1.0 and set(m) >= {"success/triangle", "success/small_inward", "iou_curve"}
-            assert list((Path(r["out"]) / "wandb").glob("offline-run-*")), "offline wandb run, uploadable with wandb sync"
     rate = {r["params"]["method"]: r["metrics"]["success_rate"] for r in records.values() if r["state"] == "finished"}
     assert rate["oracle"] >= 0.5 and rate["oracle"] >= rate["random"]  # the goal programs mostly reach their goals (32 px)
 
@@ -160,3 +161,5 @@ def test_experiment_takes_its_settings_from_wandb_config_as_under_a_sweep_agent(
     assert result["config"]["method"] == "oracle" and result["config"]["eval.trials"] == 1
     assert result["metrics"]["trials"] == 1 and set(k for k in result["metrics"] if k.startswith("success/")) == {"success/triangle"}
     assert result["metrics"]["train_steps"] == 0  # the oracle trains nothing
+    offline = list((out / "wandb").glob("offline-run-*"))
+    assert offline and list(offline[0].glob("*.wandb")), "an offline wandb run, uploadable later with wandb sync"
