@@ -47,3 +47,17 @@ _DEFAULT = FabricColour()
 def fabric_mask(pixels: np.ndarray) -> np.ndarray:
     """The default colour rule applied to an RGB image."""
     return _DEFAULT.mask(pixels)
+
+
+def snap_to_fabric(mask: np.ndarray, row: float, col: float) -> tuple[float, float, bool] | None:
+    """A pick pixel moved to the nearest fabric pixel of ``mask`` (as the real system does):
+    ``(row, col, moved)``, the pixel itself when it lies on the fabric; None when no fabric is in view."""
+    if not mask.any():
+        return None
+    r = int(np.clip(round(float(row)), 0, mask.shape[0] - 1))
+    c = int(np.clip(round(float(col)), 0, mask.shape[1] - 1))
+    if mask[r, c]:
+        return float(row), float(col), False
+    rows, cols = np.nonzero(mask)
+    k = int(np.argmin((rows - row) ** 2 + (cols - col) ** 2))
+    return float(rows[k]), float(cols[k]), True

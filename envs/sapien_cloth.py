@@ -30,6 +30,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from envs.appearance import snap_to_fabric
 from envs.base import FoldEnv, FoldStatus, ResetMode
 from envs.newton_cloth import ClothConfig, NewtonTowel
 from envs.sapien_scene import FINGER_OPEN, PandaClothScene
@@ -146,17 +147,14 @@ class SapienClothFoldEnv(FoldEnv):
         return origin + direction * t[hit].min()
 
     def _snap_to_fabric(self, pick_xy) -> tuple[float, float] | None:
-        mask = self._last_mask
-        if mask is None or not mask.any():
+        if self._last_mask is None:
             return None
-        row, col = self.camera.world_to_pixel(*pick_xy)
-        r, c = int(np.clip(round(float(row)), 0, mask.shape[0] - 1)), int(np.clip(round(float(col)), 0, mask.shape[1] - 1))
-        if mask[r, c]:
-            return float(row), float(col)
-        rows, cols = np.nonzero(mask)
-        k = int(np.argmin((rows - row) ** 2 + (cols - col) ** 2))
-        self.events["snapped_picks"] += 1
-        return float(rows[k]), float(cols[k])
+        snapped = snap_to_fabric(self._last_mask, *self.camera.world_to_pixel(*pick_xy))
+        if snapped is None:
+            return None
+        row, col, moved = snapped
+        self.events["snapped_picks"] += int(moved)
+        return row, col
 
     def _plan(self, waypoints: list[tuple[np.ndarray, float]], seed: np.ndarray | None = None) -> list[np.ndarray] | None:
         """IK for a list of (TCP position, yaw), each seeded with the previous solution (the first with

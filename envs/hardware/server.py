@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.appearance import FabricColour
+from envs.appearance import FabricColour, snap_to_fabric
 from envs.base import MAX_FOLD_DISTANCE
 from envs.hardware import protocol as P
 from envs.hardware.calibration import Calibration, CalibrationError
@@ -228,14 +228,8 @@ class FoldServer:
 
     def _snap(self, row: float, col: float) -> tuple[float, float] | None:
         mask = self._last_mask if self._last_mask is not None else self._observe()[1]
-        if not mask.any():
-            return None
-        r, c = int(round(row)), int(round(col))
-        if 0 <= r < mask.shape[0] and 0 <= c < mask.shape[1] and mask[r, c]:
-            return row, col
-        rows, cols = np.nonzero(mask)
-        k = int(np.argmin((rows - row) ** 2 + (cols - col) ** 2))
-        return float(rows[k]), float(cols[k])
+        snapped = snap_to_fabric(mask, row, col)
+        return None if snapped is None else snapped[:2]
 
     def _motion_result(self, outcome, t0: float, **extra) -> dict:
         status, reason = outcome
@@ -247,7 +241,7 @@ class FoldServer:
     def _do_fold(self, row: float, col: float, angle: float, distance: float) -> dict:
         t0 = time.time()
         res = self.calibration.resolution
-        if not (-0.5 <= row <= res - 0.5 and -0.5 <= col <= res - 0.5):
+        if not self.calibration.camera.contains_pixel(row, col):
             return {"status": "out_of_workspace", "reason": f"pick pixel ({row:.1f}, {col:.1f}) lies outside the {res}x{res} image",
                     "seconds": 0.0, "pick_pixel": [row, col]}
         if not (0.0 <= distance <= MAX_FOLD_DISTANCE):
