@@ -24,7 +24,7 @@ from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, fold_to_action, get_goal, run_program
 from envs.pictures import draw_fold_arrow, upscale
 
-__all__ = ["OracleProgramPolicy", "GoalEvaluation", "evaluate_policy", "results_table"]
+__all__ = ["OracleProgramPolicy", "GoalEvaluation", "goal_images", "evaluate_policy", "results_table"]
 
 
 class OracleProgramPolicy(TensorDictModuleBase):
@@ -58,6 +58,12 @@ class GoalEvaluation:
         return int(sum(self.successes))
 
 
+def goal_images(env: FoldEnv, goals=None) -> dict[str, np.ndarray]:
+    """Each goal's image from its fold program on the exact flat start (made once, shared by every
+    method evaluated on ``env``: on the physical backend each program costs real folds)."""
+    return {name: run_program(env, name, reset=ResetMode.FLAT).pixels for name in list(goals or GOALS)}
+
+
 def evaluate_policy(
     env: FoldEnv,
     make_policy,
@@ -69,16 +75,23 @@ def evaluate_policy(
     keep_frames: int = 1,
     progress: bool = True,
     label: str = "",
+    goals_pixels: dict[str, np.ndarray] | None = None,
 ) -> dict[str, GoalEvaluation]:
-    """``make_policy(goal_name)`` -> a policy module (so the oracle can know its goal)."""
+    """``make_policy(goal_name)`` -> a policy module (so the oracle can know its goal).
+    ``goals_pixels``: the goal images from :func:`goal_images`, made here when not given."""
     if trials < 1 or max_folds < 1:
         raise ValueError(f"trials and max_folds must be >= 1, got {trials!r} and {max_folds!r}")
-    env.set_seed(seed)
     names = list(goals or GOALS)
+    if goals_pixels is None:
+        goals_pixels = goal_images(env, names)
+    missing = [n for n in names if n not in goals_pixels]
+    if missing:
+        raise ValueError(f"no goal image given for goal(s) {missing}")
+    env.set_seed(seed)
     results = {}
     bar = tqdm(total=len(names) * trials, desc=f"evaluating {label}".strip(), disable=not progress)
     for name in names:
-        goal = run_program(env, name, reset=ResetMode.FLAT).pixels
+        goal = goals_pixels[name]
         policy = make_policy(name)
         ev = GoalEvaluation(name, goal)
         for trial in range(trials):

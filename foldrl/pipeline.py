@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from envs import ResetMode, reset_request
-from envs.goals import GOALS
+from envs.goals import GOALS, PAPER_GOALS
 from envs.pictures import image_sheet, save_png, upscale
 from foldrl.action_grid import TEST_GRID
 from foldrl.collection import collect
 from foldrl.config import config_to_dict
-from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, evaluate_policy, results_table
+from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, evaluate_policy, goal_images, results_table
 from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.qfunction import PixelQ
 from foldrl.reporting import heatmap_overlay, plot_iou_curves, save_rollout_gif
@@ -65,6 +65,14 @@ PIPELINE_PRESETS = {
     # a fixed budget of 1500 steps: on the analytic env the paper's early stop (mean loss < 0.05) fires after
     # ~560 steps, before the policy has learned most goals (measured: 1 goal at 557 steps, 5 at 2000)
     "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
+    # the main job (./run.sh): the whole pipeline on the physical SAPIEN + Newton backend, sized for a
+    # 2-core CPU (< 30 min there): 100 random folds (~1/3 of the paper's hour), 500 training steps, the
+    # scaled policy beside the random policy and the program oracle, 2 trials of up to 3 folds per
+    # paper goal. --eval.test_grid=true --eval.ablation=true add the 16x5 grid and the no-scale net.
+    "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 100,
+               "collect.out": "data/random_sapien_64px_100", "train.steps": 500, "train.early_stop_loss": 0.0,
+               "eval.trials": 2, "eval.max_folds": 3, "eval.goals": PAPER_GOALS, "eval.test_grid": False,
+               "eval.ablation": False},
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
 }
@@ -91,9 +99,10 @@ def baseline_policies(env, grid, centre_bias: float, seed: int, random: bool = T
 
 def evaluate_methods(env, policies: dict, cfg: EvalConfig) -> dict[str, dict[str, GoalEvaluation]]:
     goals = list(cfg.goals) or list(GOALS)
+    pictures = goal_images(env, goals)
     return {
         name: evaluate_policy(env, make, goals=goals, trials=cfg.trials, max_folds=cfg.max_folds, seed=cfg.seed,
-                              progress=cfg.progress, label=name)
+                              progress=cfg.progress, label=name, goals_pixels=pictures)
         for name, make in policies.items()
     }
 
