@@ -5,18 +5,28 @@ Encoder: 4 convolutions of 32 filters 5x5, strides 2, 2, 2, 1 (ReLU). Decoder: 2
 ``out_channels`` heatmaps (the paper does not name its output layer; a 1x1 projection is the
 minimal one), resized to the exact input size (inputs need not be multiples of 8).
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
+
+The network is a TensorDict module: it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
+goal channels in the canvas frame of one rotation/scale bin) and writes ``"q_heatmaps"``
+(``[B, out_channels, H, W]``), so it composes with ``TensorDictSequential`` and TorchRL's
+functional calls. :class:`~foldrl.qfunction.PixelQ` runs it over the bins of an action grid.
 """
 
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.nn import functional as F
 
 __all__ = ["FoldFCN"]
 
 
-class FoldFCN(nn.Module):
+class FoldFCN(TensorDictModuleBase):
+    in_keys = ["q_input"]
+    out_keys = ["q_heatmaps"]
+
     def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
         super().__init__()
         if in_channels < 1 or out_channels < 1 or width < 1:
@@ -33,7 +43,14 @@ class FoldFCN(nn.Module):
         self.decoder = nn.ModuleList([nn.Conv2d(width, width, 3, padding=1), nn.Conv2d(width, width, 3, padding=1)])
         self.head = nn.Conv2d(width, out_channels, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x = tensordict.get("q_input")
+        if x.dim() != 4 or x.shape[1] != self.in_channels:
+            raise ValueError(f"q_input must be [B, {self.in_channels}, H, W], got {tuple(x.shape)}")
+        tensordict.set("q_heatmaps", self._heatmaps(x))
+        return tensordict
+
+    def _heatmaps(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
         for conv in self.encoder:
             x = F.relu(conv(x))

@@ -59,13 +59,12 @@ class FoldDQNLoss(LossModule):
         q = self.value_network
         x = observation_input(tensordict["pixels"], tensordict["goal_pixels"])
         x_next = observation_input(tensordict["next", "pixels"], tensordict["next", "goal_pixels"])
-        next_mask = tensordict["next", "fabric_mask"]
         rot, scale, row, col, inside = q.geometry.bins_of(tensordict["action"])
         with self.value_network_params.to_module(q, preserve_module_state=False):
             q_sa = q.values_at(x, rot, scale, row, col)
         with torch.no_grad():
             with self.value_network_params.data.to_module(q, preserve_module_state=False):
-                best, _ = q.greedy(x_next, next_mask)
+                best, _ = q.greedy(tensordict["next"])
             with self.target_value_network_params.to_module(q, preserve_module_state=False):
                 q_next = q.values_at(x_next, best.rot, best.scale, best.row, best.col)
             q_next = torch.where(torch.isinf(best.value), torch.zeros_like(q_next), q_next)  # no fabric in s'

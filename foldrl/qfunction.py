@@ -1,6 +1,9 @@
 """Pixel-wise goal-conditioned Q-values over the action grid, and greedy decoding.
 
-``PixelQ`` turns the 6-channel (observation, goal) input into Q-maps for every bin:
+``PixelQ`` is a TensorDict module: from ``pixels``, ``goal_pixels`` and ``fabric_mask`` it writes the
+Q-maps of every bin, ``("q_maps", "scale_<j>")`` ``[..., n_rot, S_j, S_j]``, and which of their
+pixels are valid picks, ``("pick_valid", "scale_<j>")``. It runs its network (the
+:class:`~foldrl.models.FoldFCN` TensorDict module, ``q_input`` -> ``q_heatmaps``) per bin:
 
 * **scaled** (the paper's method): for bin (rotation i, scale j) the input is rotated and scaled
   into its canvas (:class:`~foldrl.action_grid.GridGeometry`) and the network's single heatmap
@@ -20,7 +23,8 @@ import contextlib
 from dataclasses import dataclass
 
 import torch
-from torch import nn
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 from foldrl.action_grid import ActionGrid, GridGeometry
 from foldrl.models import FoldFCN
@@ -73,11 +77,15 @@ def argmax_bins(q_maps: list[torch.Tensor], valid: list[torch.Tensor]) -> Greedy
     return Greedy(best_v, best_r, best_s, best_row, best_col)
 
 
-class PixelQ(nn.Module):
+class PixelQ(TensorDictModuleBase):
     """Q-maps of one network over an action grid (scaled method or no-scale ablation)."""
+
+    in_keys = ["pixels", "goal_pixels", "fabric_mask"]
 
     def __init__(self, net: FoldFCN, grid: ActionGrid, resolution: int, scaled: bool = True, fast: bool = False) -> None:
         super().__init__()
+        if not isinstance(net, FoldFCN):
+            raise TypeError(f"PixelQ needs a FoldFCN network, got {type(net).__name__}")
         expected = 1 if scaled else len(grid.scales)
         if net.out_channels != expected:
             raise ValueError(
@@ -88,6 +96,7 @@ class PixelQ(nn.Module):
         self.scaled = scaled
         self.fast = fast
         self.geometry = GridGeometry(grid, resolution, scaled=scaled)
+        self.out_keys = [(k, f"scale_{j}") for k in ("q_maps", "pick_valid") for j in range(len(grid.scales))]
 
     @property
     def grid(self) -> ActionGrid:
@@ -105,9 +114,27 @@ class PixelQ(nn.Module):
 
     def _run(self, x: torch.Tensor) -> torch.Tensor:
         if not self.fast:
-            return self.net(x)
+            return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"]
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            return self.net(x.contiguous(memory_format=torch.channels_last)).float()
+            x = x.contiguous(memory_format=torch.channels_last)
+            return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"].float()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        pixels = tensordict["pixels"]
+        batch = pixels.shape[:-3]
+        x = observation_input(pixels, tensordict["goal_pixels"])
+        q_maps, valid = self.all_maps(x, tensordict["fabric_mask"].reshape(-1, *pixels.shape[-3:-1]))
+        for j, (q, ok) in enumerate(zip(q_maps, valid)):
+            tensordict.set(("q_maps", f"scale_{j}"), q.reshape(*batch, *q.shape[1:]))
+            tensordict.set(("pick_valid", f"scale_{j}"), ok.reshape(*batch, *ok.shape[1:]))
+        return tensordict
+
+    def read_maps(self, tensordict: TensorDictBase) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The per-scale Q-maps and valid masks that :meth:`forward` wrote, batch flattened: ``[B, n_rot, S_j, S_j]``."""
+        n = len(self.grid.scales)
+        q_maps = [tensordict["q_maps", f"scale_{j}"] for j in range(n)]
+        valid = [tensordict["pick_valid", f"scale_{j}"] for j in range(n)]
+        return [q.reshape(-1, *q.shape[-3:]) for q in q_maps], [v.reshape(-1, *v.shape[-3:]) for v in valid]
 
     def maps(self, x: torch.Tensor, rot: torch.Tensor, scale: int) -> torch.Tensor:
         """Q-maps ``[B, S, S]`` of bins (rot[b], scale) for inputs ``[B, 6, R, R]``."""
@@ -146,8 +173,9 @@ class PixelQ(nn.Module):
             out[idx] = q[torch.arange(len(idx)), row[idx], col[idx]].float()
         return out
 
-    def greedy(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[Greedy, list[torch.Tensor]]:
-        q_maps, valid = self.all_maps(x, mask)
+    def greedy(self, tensordict: TensorDictBase) -> tuple[Greedy, list[torch.Tensor]]:
+        """The best bin and pixel per sample of ``tensordict`` (read-only: the maps go to a copy)."""
+        q_maps, valid = self.read_maps(self(tensordict.select(*self.in_keys)))
         return argmax_bins(q_maps, valid), q_maps
 
     @contextlib.contextmanager

@@ -3,6 +3,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
 
 from envs import FoldStatus, ResetMode
 from foldrl.action_grid import TEST_GRID, TRAIN_GRID
@@ -16,7 +17,7 @@ torch.manual_seed(0)
 @pytest.mark.parametrize("size", [33, 64, 100])
 def test_fcn_keeps_the_input_resolution(size):
     net = FoldFCN(out_channels=3)
-    out = net(torch.randn(2, 6, size, size))
+    out = net(TensorDict({"q_input": torch.randn(2, 6, size, size)}, batch_size=[2]))["q_heatmaps"]
     assert out.shape == (2, 3, size, size)
     assert sum(p.numel() for p in net.parameters()) == (6 * 32 * 25 + 32) + 3 * (32 * 32 * 25 + 32) + 2 * (32 * 32 * 9 + 32) + (32 * 3 + 3)
 
@@ -88,10 +89,41 @@ def test_test_time_grid_for_scaled_only():
 def test_bf16_channels_last_keeps_the_argmax():
     net = FoldFCN()
     pix = torch.randint(0, 255, (4, 48, 48, 3), dtype=torch.uint8)
-    x = observation_input(pix, pix.flip(1))
-    mask = torch.ones(4, 48, 48, dtype=torch.bool)
-    ref, ref_maps = PixelQ(net, TRAIN_GRID, 48).greedy(x, mask)
-    fast, fast_maps = PixelQ(net, TRAIN_GRID, 48, fast=True).greedy(x, mask)
+    td = TensorDict({"pixels": pix, "goal_pixels": pix.flip(1), "fabric_mask": torch.ones(4, 48, 48, dtype=torch.bool)}, [4])
+    ref, ref_maps = PixelQ(net, TRAIN_GRID, 48).greedy(td)
+    fast, fast_maps = PixelQ(net, TRAIN_GRID, 48, fast=True).greedy(td)
     for a, b in zip(ref_maps, fast_maps):
         assert (a - b).abs().max() <= 0.02 * a.abs().max() + 1e-3
     assert (ref.value - fast.value).abs().max() <= 0.02 * ref.value.abs().max() + 1e-3
+
+
+def test_the_fcn_and_the_q_are_tensordict_modules():
+    net = FoldFCN()
+    seq = TensorDictSequential(net)  # composes as a TensorDict module
+    assert seq.in_keys == ["q_input"] and seq.out_keys == ["q_heatmaps"]
+    with pytest.raises(ValueError, match=r"q_input must be \[B, 6, H, W\], got \(2, 3, 32, 32\)"):
+        net(TensorDict({"q_input": torch.randn(2, 3, 32, 32)}, [2]))
+    with pytest.raises(TypeError, match="needs a FoldFCN network, got Conv2d"):
+        PixelQ(torch.nn.Conv2d(6, 1, 1), TRAIN_GRID, 32)
+    q = PixelQ(net, TRAIN_GRID, 32)
+    pix = torch.randint(0, 255, (2, 3, 32, 32, 3), dtype=torch.uint8)  # batch [2, 3]
+    mask = torch.zeros(2, 3, 32, 32, dtype=torch.bool)
+    mask[..., 8:24, 8:24] = True
+    td = TensorDict({"pixels": pix, "goal_pixels": pix.flip(-2), "fabric_mask": mask}, [2, 3])
+    with torch.no_grad():
+        out = q(td.clone())
+    sizes = q.geometry.canvas_sizes
+    for j, size in enumerate(sizes):
+        assert out["q_maps", f"scale_{j}"].shape == (2, 3, 8, size, size)
+        assert out["pick_valid", f"scale_{j}"].dtype == torch.bool
+    # the maps of one sample are those of the tensor path on that sample alone
+    x = observation_input(pix[1, 2], pix[1, 2].flip(-2))
+    maps, valid = q.all_maps(x, mask[1, 2][None])
+    for j in range(len(sizes)):
+        torch.testing.assert_close(out["q_maps", f"scale_{j}"][1, 2], maps[j][0], rtol=1e-5, atol=1e-6)
+        assert torch.equal(out["pick_valid", f"scale_{j}"][1, 2], valid[j][0])
+    # the greedy policy acts on that argmax and leaves the maps out of the env's tensordict
+    acted = GreedyFoldPolicy(q)(td.clone())
+    best = argmax_bins(*q.read_maps(out))
+    assert torch.equal(acted["rotation_index"].reshape(-1), best.rot) and torch.equal(acted["scale_index"].reshape(-1), best.scale)
+    assert "q_maps" not in acted.keys() and acted["action"].shape == (2, 3, 4)

@@ -1,6 +1,7 @@
 """The greedy fold policy: argmax of a :class:`~foldrl.qfunction.PixelQ` over the action grid.
 
-Reads ``pixels``, ``fabric_mask`` and ``goal_pixels``; writes the physical ``action`` for the env,
+Reads ``pixels``, ``fabric_mask`` and ``goal_pixels``; runs the Q module on them (its per-bin
+Q-maps stay out of the env's tensordict); writes the physical ``action`` for the env,
 the bins it chose (``rotation_index``, ``scale_index``), its ``q_value``, and -- with
 ``keep_heatmaps=True`` -- ``q_heatmap``: the Q-map of the chosen rotation/scale mapped back to the
 original image frame (NaN where the rotated canvas does not reach), for visualisation.
@@ -12,7 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from foldrl.qfunction import PixelQ, observation_input
+from foldrl.qfunction import PixelQ
 
 __all__ = ["GreedyFoldPolicy"]
 
@@ -29,12 +30,10 @@ class GreedyFoldPolicy(TensorDictModuleBase):
             self.out_keys = [*self.out_keys, "q_heatmap"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pixels = tensordict["pixels"]
-        batch = pixels.shape[:-3]
-        x = observation_input(pixels, tensordict["goal_pixels"])
-        mask = tensordict["fabric_mask"].reshape(-1, *pixels.shape[-3:-1])
+        batch = tensordict["pixels"].shape[:-3]
+        mask_shape = tensordict["fabric_mask"].shape[-2:]
         with self.q.evaluating():
-            best, q_maps = self.q.greedy(x, mask)
+            best, q_maps = self.q.greedy(tensordict)
             action = self.q.geometry.action_of(best.rot, best.scale, best.row, best.col)
             tensordict.set("action", action.reshape(*batch, 4))
             tensordict.set("rotation_index", best.rot.reshape(*batch, 1))
@@ -42,9 +41,9 @@ class GreedyFoldPolicy(TensorDictModuleBase):
             tensordict.set("q_value", best.value.reshape(*batch, 1))
             if self.keep_heatmaps:
                 rows = []
-                for b in range(x.shape[0]):
+                for b in range(best.rot.shape[0]):
                     j, r = int(best.scale[b]), int(best.rot[b])
                     chosen = q_maps[j][b : b + 1, r : r + 1]
                     rows.append(self.q.geometry.unwarp(chosen, torch.tensor([r]), j)[0, 0])
-                tensordict.set("q_heatmap", torch.stack(rows).reshape(*batch, *mask.shape[-2:]))
+                tensordict.set("q_heatmap", torch.stack(rows).reshape(*batch, *mask_shape))
         return tensordict
