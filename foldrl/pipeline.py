@@ -67,11 +67,12 @@ PIPELINE_PRESETS = {
     "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
     # the main job (./run.sh): the whole pipeline on the physical SAPIEN + Newton backend, sized for a
     # 2-core CPU (< 30 min there): 100 random folds (~1/3 of the paper's hour), 500 training steps, the
-    # scaled policy beside the random policy and the program oracle, 2 trials of up to 3 folds per
-    # paper goal. --eval.test_grid=true --eval.ablation=true add the 16x5 grid and the no-scale net.
+    # scaled policy beside the random policy and the program oracle, 2 trials of up to 4 folds (every
+    # paper goal needs at most 4) per paper goal. --eval.test_grid=true --eval.ablation=true add the
+    # 16x5 grid and the no-scale net.
     "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 100,
                "collect.out": "data/random_sapien_64px_100", "train.steps": 500, "train.early_stop_loss": 0.0,
-               "eval.trials": 2, "eval.max_folds": 3, "eval.goals": PAPER_GOALS, "eval.test_grid": False,
+               "eval.trials": 2, "eval.max_folds": 4, "eval.goals": PAPER_GOALS, "eval.test_grid": False,
                "eval.ablation": False},
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},

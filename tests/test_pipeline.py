@@ -74,3 +74,20 @@ def test_recipes_name_bad_settings():
     assert res.returncode == 2 and "unknown config key --train.stepz" in res.stderr
     res = _run(["recipes/evaluate.py", "--env.resolution=64"])
     assert res.returncode == 2 and "--checkpoint=PATH is required" in res.stderr
+
+
+def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path):
+    """./run.sh's preset ``sapien`` end to end on SAPIEN + Newton, shrunk: 6 robot folds, 4 steps, one goal."""
+    out, data = tmp_path / "run", tmp_path / "data"
+    res = _run(["recipes/dqn_scaled.py", "--preset=sapien", "--collect.size=6", "--train.steps=4", "--eval.trials=1",
+                "--eval.max_folds=1", "--eval.goals=small_inward", f"--out={out}", f"--collect.out={data}", *QUIET])
+    assert res.returncode == 0, res.stdout + res.stderr
+    config = json.loads((out / "config.json").read_text())
+    assert config["collect"]["env"]["backend"] == "sapien" and config["collect"]["env"]["resolution"] == 64
+    assert config["eval"]["ablation"] is False and config["eval"]["test_grid"] is False
+    meta = json.loads((data / "metadata.json").read_text())
+    assert meta["settings"]["env"]["backend"] == "sapien" and meta["settings"]["size"] == 6
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["results"]) == {"scaled", "random", "oracle"} and summary["train_steps"] == 4
+    assert "| small_inward |" in (out / "results.md").read_text()
+    assert cv2.imread(str(out / "heatmap_small_inward.png")) is not None
