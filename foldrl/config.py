@@ -5,7 +5,7 @@
 * Values are parsed by the field's type: ``int``, ``float``, ``str``, ``bool`` (true/false/1/0/yes/no),
   tuples as comma-separated lists (``--grid.scales=2,1,0.5``).
 * ``--preset=NAME`` applies a named set of values first (e.g. ``paper``); later flags override it.
-* ``--help`` lists every field with its default.
+* ``--help`` lists every field with the value it would run with (after presets and flags).
 * An unknown key or a value that does not parse is an error naming it.
 """
 
@@ -116,13 +116,14 @@ def parse_config(cfg, argv: Sequence[str] | None = None, presets: Mapping[str, M
     argv = list(sys.argv[1:] if argv is None else argv)
     presets = presets or {}
     pairs: list[tuple[str, str]] = []
+    want_help = False
     i = 0
     while i < len(argv):
         arg = argv[i]
         if arg in ("-h", "--help"):
-            print(f"usage: {prog or 'recipe'} [--key=value ...]" + (f"  presets: {', '.join(presets)}" if presets else ""))
-            print("\n".join(config_help(cfg)))
-            raise SystemExit(0)
+            want_help = True
+            i += 1
+            continue
         if not arg.startswith("--"):
             raise ConfigError(f"unexpected argument {arg!r}: settings are given as --key=value")
         if "=" in arg:
@@ -139,4 +140,9 @@ def parse_config(cfg, argv: Sequence[str] | None = None, presets: Mapping[str, M
             if value not in presets:
                 raise ConfigError(f"unknown preset {value!r}; available: {sorted(presets)}")
             cfg = apply_overrides(cfg, presets[value])
-    return apply_overrides(cfg, {k: v for k, v in pairs if k != "preset"})
+    cfg = apply_overrides(cfg, {k: v for k, v in pairs if k != "preset"})
+    if want_help:  # the settings as they would run, after the presets and flags given
+        print(f"usage: {prog or 'recipe'} [--key=value ...]" + (f"  presets: {', '.join(presets)}" if presets else ""))
+        print("\n".join(config_help(cfg)))
+        raise SystemExit(0)
+    return cfg

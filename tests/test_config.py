@@ -31,3 +31,13 @@ def test_parse_nested_typed_values_and_presets():
 def test_bad_input_names_the_bad_value(argv, match):
     with pytest.raises(ConfigError, match=match):
         parse_config(CollectConfig(), argv, COLLECT_PRESETS)
+
+
+def test_help_lists_the_values_a_run_would_use(capsys):
+    with pytest.raises(SystemExit) as stop:
+        parse_config(CollectConfig(), ["--help", "--preset=cpu", "--size=40"], COLLECT_PRESETS, prog="collect.py")
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert "presets: paper, cpu" in out and "  --env.resolution=64\n" in out and "  --size=40\n" in out
+    with pytest.raises(ConfigError, match="unknown config key --sizes"):  # a bad flag is named even beside --help
+        parse_config(CollectConfig(), ["--help", "--sizes=40"], COLLECT_PRESETS)
