@@ -6,7 +6,7 @@ Encoder: 4 convolutions of 32 filters 5x5, strides 2, 2, 2, 1 (ReLU). Decoder: 2
 minimal one), resized to the exact input size (inputs need not be multiples of 8).
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
 
-The network is a TensorDict module: it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
+``FoldFCN`` is a ``tensordict.nn.TensorDictModule`` around the convolutions (:class:`FCNLayers`): it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
 goal channels in the canvas frame of one rotation/scale bin) and writes ``"q_heatmaps"``
 (``[B, out_channels, H, W]``), so it composes with ``TensorDictSequential`` and TorchRL's
 functional calls. :class:`~foldrl.qfunction.PixelQ` runs it over the bins of an action grid.
@@ -14,18 +14,18 @@ functional calls. :class:`~foldrl.qfunction.PixelQ` runs it over the bins of an 
 
 from __future__ import annotations
 
+import re
+
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["FoldFCN"]
+__all__ = ["FoldFCN", "FCNLayers", "upgrade_state_dict"]
 
 
-class FoldFCN(TensorDictModuleBase):
-    in_keys = ["q_input"]
-    out_keys = ["q_heatmaps"]
+class FCNLayers(nn.Module):
+    """The convolutions on tensors: ``[B, in_channels, H, W]`` -> ``[B, out_channels, H, W]``."""
 
     def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
         super().__init__()
@@ -43,14 +43,9 @@ class FoldFCN(TensorDictModuleBase):
         self.decoder = nn.ModuleList([nn.Conv2d(width, width, 3, padding=1), nn.Conv2d(width, width, 3, padding=1)])
         self.head = nn.Conv2d(width, out_channels, 1)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x = tensordict.get("q_input")
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or x.shape[1] != self.in_channels:
             raise ValueError(f"q_input must be [B, {self.in_channels}, H, W], got {tuple(x.shape)}")
-        tensordict.set("q_heatmaps", self._heatmaps(x))
-        return tensordict
-
-    def _heatmaps(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
         for conv in self.encoder:
             x = F.relu(conv(x))
@@ -60,3 +55,27 @@ class FoldFCN(TensorDictModuleBase):
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
         x = self.head(x)
         return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class FoldFCN(TensorDictModule):
+    """The paper's FCN as a TensorDict module: ``q_input`` -> ``q_heatmaps``."""
+
+    def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
+        super().__init__(FCNLayers(in_channels, out_channels, width), in_keys=["q_input"], out_keys=["q_heatmaps"])
+
+    @property
+    def in_channels(self) -> int:
+        return self.module.in_channels
+
+    @property
+    def out_channels(self) -> int:
+        return self.module.out_channels
+
+
+_V1_KEY = re.compile(r"(^|\.)net\.(encoder|decoder|head)\.")
+
+
+def upgrade_state_dict(state: dict) -> dict:
+    """Checkpoints written before the FCN became a ``TensorDictModule`` name its layers
+    ``net.encoder...``; now they are ``net.module.encoder...``. Other keys are kept."""
+    return {_V1_KEY.sub(r"\1net.module.\2.", k): v for k, v in state.items()}

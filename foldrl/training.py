@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from foldrl.action_grid import ActionGrid
 from foldrl.config import config_to_dict
 from foldrl.dataset import FoldDataset
-from foldrl.models import FoldFCN
+from foldrl.models import FoldFCN, upgrade_state_dict
 from foldrl.objectives import FoldDQNLoss
 from foldrl.qfunction import PixelQ
 from foldrl.relabel import HindsightGoals, RandomRigidShift
@@ -83,7 +83,7 @@ def load_q(checkpoint: str | Path, fast: bool = True) -> PixelQ:
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     meta = state["meta"]
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
-    q.load_state_dict(state["q"])
+    q.load_state_dict(upgrade_state_dict(state["q"]))
     return q
 
 
@@ -133,7 +133,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
             raise ValueError(f"{ckpt_path} belongs to another method or dataset; use another --out")
-        loss_module.load_state_dict(state["loss_module"])
+        loss_module.load_state_dict(upgrade_state_dict(state["loss_module"]))
         optimiser.load_state_dict(state["optimiser"])
         updater.counter = state["updater_counter"]
         torch.set_rng_state(state["rng"]["torch"])

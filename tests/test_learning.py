@@ -110,6 +110,22 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(dataset, tmp_p
     assert q.scaled == (method == "scaled") and q.geometry.resolution == 32
 
 
+def test_checkpoints_from_before_the_fcn_was_a_tensordict_module_still_load_and_resume(dataset, tmp_path):
+    base = dict(dataset=str(dataset.path), checkpoint_every=3, progress=False, early_stop_window=1000)
+    train(TrainConfig(out=str(tmp_path / "straight"), steps=6, **base))
+    train(TrainConfig(out=str(tmp_path / "old"), steps=3, **base))
+    path = tmp_path / "old" / "checkpoint.pt"
+    state = torch.load(path, weights_only=False)
+    old = lambda sd: {k.replace("net.module.", "net."): v for k, v in sd.items()}  # noqa: E731 -- the former key layout
+    state["q"], state["loss_module"] = old(state["q"]), old(state["loss_module"])
+    assert any(k.startswith("net.encoder.") for k in state["q"])
+    torch.save(state, path)
+    q = load_q(path)
+    torch.testing.assert_close(q.net.module.head.weight, state["q"]["net.head.weight"])
+    train(TrainConfig(out=str(tmp_path / "old"), steps=6, **base))
+    assert _losses(tmp_path / "old") == _losses(tmp_path / "straight")
+
+
 def test_training_refuses_bad_settings(dataset, tmp_path):
     with pytest.raises(ValueError, match="unknown method 'fancy'"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "x"), method="fancy", steps=1, progress=False))

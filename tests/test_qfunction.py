@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 
 from envs import FoldStatus, ResetMode
 from foldrl.action_grid import TEST_GRID, TRAIN_GRID
@@ -99,6 +99,7 @@ def test_bf16_channels_last_keeps_the_argmax():
 
 def test_the_fcn_and_the_q_are_tensordict_modules():
     net = FoldFCN()
+    assert isinstance(net, TensorDictModule) and isinstance(PixelQ(net, TRAIN_GRID, 32), TensorDictModuleBase)
     seq = TensorDictSequential(net)  # composes as a TensorDict module
     assert seq.in_keys == ["q_input"] and seq.out_keys == ["q_heatmaps"]
     with pytest.raises(ValueError, match=r"q_input must be \[B, 6, H, W\], got \(2, 3, 32, 32\)"):
