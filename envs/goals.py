@@ -2,7 +2,8 @@
 
 A fold program is a sequence of folds in workspace coordinates (metres, conventions of
 :mod:`envs.camera`), executed from the flat, centred towel. Running a program on any backend gives
-that backend's goal image and goal state (``run_program``). Programs are written for the paper's
+that backend's goal image and goal state (``make_goal``: ``run_program`` from the flat start, every
+fold required to come out OK). Programs are written for the paper's
 30 cm towel and scale with the env's ``towel_size``.
 
 Every fold picks an edge or a corner of the towel (the outermost layer there), which is how a robot
@@ -50,6 +51,8 @@ __all__ = [
     "PROGRAM_TOWEL_SIZE",
     "fold_to_action",
     "get_goal",
+    "GoalProgramFailed",
+    "make_goal",
     "run_program",
     "save_goal_sheet",
 ]
@@ -206,10 +209,36 @@ def run_program(
     return result
 
 
+class GoalProgramFailed(RuntimeError):
+    pass
+
+
+def make_goal(env: FoldEnv, program: FoldProgram | str, attempts: int = 3) -> GoalResult:
+    """A goal image and state: ``program`` run from the exact flat start, every fold ``OK``.
+
+    A fold the env flags (``SIM_UNSTABLE``: the towel was reset to flat; ``UNREACHABLE``; ...) would
+    make a goal of something else -- on the physical backend a flat towel once stood in for the
+    double-straight goal that way. Such a run is repeated from a jittered flat start (the env's small
+    rotation/offset, which the success measure's registration absorbs), ``attempts`` runs in all;
+    then :class:`GoalProgramFailed` names the goal and every run's statuses."""
+    if attempts < 1:
+        raise ValueError(f"attempts must be >= 1, got {attempts!r}")
+    tried = []
+    for i in range(attempts):
+        result = run_program(env, program, reset=ResetMode.FLAT if i == 0 else ResetMode.FLAT_JITTERED)
+        if all(s == FoldStatus.OK for s in result.statuses):
+            return result
+        tried.append([s.name for s in result.statuses])
+    raise GoalProgramFailed(
+        f"goal {result.program.name!r}: no run of its fold program on {env.backend_name} came out with every fold OK "
+        f"in {attempts} attempts (statuses per run: {tried})"
+    )
+
+
 def save_goal_sheet(env: FoldEnv, path, goals=None) -> tuple[dict[str, GoalResult], np.ndarray]:
     """Run every goal program on ``env`` and save one sheet: each goal's steps, folds drawn as arrows."""
     names = list(goals or GOALS)
-    results = {name: run_program(env, name) for name in names}
+    results = {name: make_goal(env, name) for name in names}
     width = max(len(r.frames) for r in results.values())
     images, titles = [], []
     for name, res in results.items():

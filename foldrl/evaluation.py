@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from envs import FoldEnv, ResetMode, reset_request
-from envs.goals import GOALS, fold_to_action, get_goal, run_program
+from envs.goals import GOALS, fold_to_action, get_goal, make_goal
 from envs.pictures import draw_fold_arrow, upscale
 
 __all__ = ["OracleProgramPolicy", "GoalEvaluation", "goal_images", "evaluate_policy", "results_table"]
@@ -61,7 +61,7 @@ class GoalEvaluation:
 def goal_images(env: FoldEnv, goals=None) -> dict[str, np.ndarray]:
     """Each goal's image from its fold program on the exact flat start (made once, shared by every
     method evaluated on ``env``: on the physical backend each program costs real folds)."""
-    return {name: run_program(env, name, reset=ResetMode.FLAT).pixels for name in list(goals or GOALS)}
+    return {name: make_goal(env, name).pixels for name in list(goals or GOALS)}
 
 
 def evaluate_policy(

@@ -28,7 +28,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from envs import FoldEnv, ResetMode, reset_request
-from envs.goals import GOALS, run_program
+from envs.goals import GOALS, make_goal, run_program
 from foldrl.policies import RandomFoldPolicy
 
 __all__ = ["GoalCalibration", "CalibrationReport", "calibrate_success"]
@@ -129,7 +129,7 @@ def calibrate_success(
     names = list(goals or GOALS)
     env.set_seed(seed)
     policy = RandomFoldPolicy(seed=seed)
-    goal_images = {n: run_program(env, n, reset=ResetMode.FLAT).pixels for n in names}
+    goal_images = {n: make_goal(env, n).pixels for n in names}
     report = CalibrationReport(
         backend=env.backend_name,
         resolution=env.camera.resolution,

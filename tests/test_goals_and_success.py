@@ -6,8 +6,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs import ResetMode, SuccessMeasure, make_env
-from envs.goals import GOALS, PAPER_GOALS, TEST_TIME_GOALS, FoldProgram, get_goal, run_program, save_goal_sheet
+from envs import FoldStatus, ResetMode, SuccessMeasure, make_env
+from envs.goals import (
+    GOALS, PAPER_GOALS, TEST_TIME_GOALS, Fold, FoldProgram, GoalProgramFailed, get_goal, make_goal, run_program, save_goal_sheet,
+)
 from foldrl.success_calibration import calibrate_success
 
 from conftest import RES
@@ -109,3 +111,14 @@ def test_goal_sheet_is_written(env, tmp_path):
     img = cv2.imread(str(tmp_path / "goals.png"))
     assert img is not None and img.shape[:2] == sheet.shape[:2]
     assert set(results) == set(GOALS)
+
+
+def test_a_goal_is_made_only_from_a_program_run_whose_folds_all_came_out_ok():
+    env = make_env("ideal", resolution=RES, seed=0)
+    good = make_goal(env, "triangle")
+    assert good.statuses == [FoldStatus.OK] and good.pixels.shape == (RES, RES, 3)
+    # a fold that picks off the towel is a NO_OP on the analytic env: that run is no goal of the program
+    off = FoldProgram("off_towel", "off towel", (Fold((0.16, 0.16), math.pi, 0.13),))
+    assert run_program(env, off).statuses == [FoldStatus.NO_OP]
+    with pytest.raises(GoalProgramFailed, match=r"goal 'off_towel'.*in 2 attempts.*\[\['NO_OP'\], \['NO_OP'\]\]"):
+        make_goal(env, off, attempts=2)

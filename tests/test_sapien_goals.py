@@ -7,7 +7,7 @@ same program from the flat towel) by the success measure in at least 9 of 10 jit
 import pytest
 
 from envs import ResetMode, make_env
-from envs.goals import PAPER_GOALS, run_program
+from envs.goals import PAPER_GOALS, make_goal, run_program
 
 pytestmark = pytest.mark.slow
 
@@ -24,7 +24,7 @@ def sim():
 
 @pytest.mark.parametrize("name", PAPER_GOALS)
 def test_goal_program_succeeds_in_nine_of_ten_trials(sim, name):
-    goal = run_program(sim, name, reset=ResetMode.FLAT).pixels
+    goal = make_goal(sim, name).pixels
     results = [run_program(sim, name, reset=ResetMode.FLAT_JITTERED, goal_pixels=goal).final for _ in range(TRIALS)]
     successes = sum(bool(r["success"]) for r in results)
     mismatches = [round(float(r["goal_mismatch"]), 3) for r in results]
