@@ -113,11 +113,14 @@ class PixelQ(TensorDictModuleBase):
         return PixelQ(self.net, grid, self.geometry.resolution, scaled=self.scaled, fast=self.fast)
 
     def _run(self, x: torch.Tensor) -> torch.Tensor:
+        """The network's heatmaps of canvases ``[B, 6, S, S]`` (fp32 out, whatever ran inside)."""
         if not self.fast:
-            return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"]
+            return self._heatmaps(x)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            x = x.contiguous(memory_format=torch.channels_last)
-            return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"].float()
+            return self._heatmaps(x.contiguous(memory_format=torch.channels_last)).float()
+
+    def _heatmaps(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         pixels = tensordict["pixels"]
