@@ -186,3 +186,15 @@ def test_the_recipes_run_unchanged_on_the_hardware_backend(fold_server, tmp_path
         cwd=ROOT, capture_output=True, text=True, timeout=200, env=env,
     )
     assert gone.returncode == 3 and "no answer from the fold server at tcp://127.0.0.1:1" in gone.stderr, gone.stderr
+
+
+def test_the_default_safety_limits_allow_every_fold_of_the_goal_library():
+    """The server once refused the triangle's 0.40 m diagonal fold (cap 0.35 m), so its goal could not be made."""
+    from envs.goals import GOALS
+    from envs.hardware.safety import SafetyLimits
+
+    limits = SafetyLimits(x=(-1.0, 1.0), y=(-1.0, 1.0), z=(-1.0, 1.0))
+    longest = max(f.distance for g in GOALS.values() for f in g.for_towel(0.30))
+    assert 0.39 < longest <= limits.max_fold_distance
+    assert limits.check([[0.0, 0.0, 0.0]], distance=longest) is None
+    assert "exceeds the configured maximum" in limits.check([[0.0, 0.0, 0.0]], distance=limits.max_fold_distance + 0.01)

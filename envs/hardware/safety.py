@@ -19,6 +19,9 @@ import numpy as np
 __all__ = ["SafetyLimits", "SafetyError"]
 
 
+DEFAULT_MAX_FOLD_DISTANCE = 0.45  # m
+
+
 class SafetyError(ValueError):
     """Broken safety limits (the server refuses to start with them)."""
 
@@ -28,7 +31,9 @@ class SafetyLimits:
     x: tuple[float, float]
     y: tuple[float, float]
     z: tuple[float, float]
-    max_fold_distance: float = 0.35
+    # the goal library's longest fold is the triangle's 0.40 m diagonal carry (30 cm towel); the box
+    # bounds every waypoint besides
+    max_fold_distance: float = DEFAULT_MAX_FOLD_DISTANCE
 
     def __post_init__(self) -> None:
         for name in ("x", "y", "z"):
@@ -78,7 +83,7 @@ class SafetyLimits:
     def load(cls, path) -> "SafetyLimits":
         try:
             d = json.loads(Path(path).read_text())
-            return cls(x=tuple(d["x"]), y=tuple(d["y"]), z=tuple(d["z"]), max_fold_distance=float(d.get("max_fold_distance", 0.35)))
+            return cls(x=tuple(d["x"]), y=tuple(d["y"]), z=tuple(d["z"]), max_fold_distance=float(d.get("max_fold_distance", DEFAULT_MAX_FOLD_DISTANCE)))
         except FileNotFoundError:
             raise SafetyError(f"safety file {path} does not exist") from None
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
