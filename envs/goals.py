@@ -209,8 +209,9 @@ def run_program(
     return result
 
 
-class GoalProgramFailed(RuntimeError):
-    pass
+class GoalProgramFailed(ValueError):
+    """No clean run of a goal's fold program on this env (and these settings): the goal cannot be made.
+    A ``ValueError``, so the recipes report it as a one-line error (exit 2) like other bad settings."""
 
 
 def make_goal(env: FoldEnv, program: FoldProgram | str, attempts: int = 3) -> GoalResult:

@@ -29,9 +29,13 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    env = eval_env(cfg.env, cfg.eval)
-    policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, oracle=cfg.eval.baselines)
-    methods = evaluate_methods(env, policies, cfg.eval)
+    try:
+        env = eval_env(cfg.env, cfg.eval)
+        policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, oracle=cfg.eval.baselines)
+        methods = evaluate_methods(env, policies, cfg.eval)
+    except (ValueError, ConnectionError) as err:  # bad env settings, a goal that cannot be made, a lost fold server
+        print(f"error: {err}", file=sys.stderr)
+        return 3 if isinstance(err, ConnectionError) else 2
     header = f"Random policy on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
     print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
     return 0

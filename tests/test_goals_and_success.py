@@ -122,3 +122,6 @@ def test_a_goal_is_made_only_from_a_program_run_whose_folds_all_came_out_ok():
     assert run_program(env, off).statuses == [FoldStatus.NO_OP]
     with pytest.raises(GoalProgramFailed, match=r"goal 'off_towel'.*in 2 attempts.*\[\['NO_OP'\], \['NO_OP'\]\]"):
         make_goal(env, off, attempts=2)
+    # the recipes report it as a one-line error, as they do bad settings
+    with pytest.raises(ValueError, match="off_towel"):
+        make_goal(env, off, attempts=1)
