@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -91,3 +92,14 @@ def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path
     assert set(summary["results"]) == {"scaled", "random", "oracle"} and summary["train_steps"] == 4
     assert "| small_inward |" in (out / "results.md").read_text()
     assert cv2.imread(str(out / "heatmap_small_inward.png")) is not None
+
+
+def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path):
+    args = ["recipes/random_baseline.py", "--env.resolution=32", "--eval.max_folds=1", "--eval.goals=triangle",
+            "--eval.progress=false", f"--out={tmp_path / 'rb'}"]
+    ok = _run([*args, "--eval.trials=2"])
+    assert ok.returncode == 0, ok.stderr
+    table = (tmp_path / "rb" / "results.md").read_text()
+    assert "| goal | random | oracle |" in table and re.search(r"\| triangle \| [0-2]/2 \| [0-2]/2 \|", table), table
+    bad = _run([*args, "--eval.trials=0"])
+    assert bad.returncode == 2 and "error: trials and max_folds must be >= 1, got 0" in bad.stderr and "Traceback" not in bad.stderr
