@@ -24,7 +24,7 @@ from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, fold_to_action, get_goal, make_goal
 from envs.pictures import draw_fold_arrow, upscale
 
-__all__ = ["OracleProgramPolicy", "GoalEvaluation", "goal_images", "evaluate_policy", "results_table"]
+__all__ = ["OracleProgramPolicy", "GoalEvaluation", "goal_images", "evaluate_policy", "pad_iou_curves", "results_table"]
 
 
 class OracleProgramPolicy(TensorDictModuleBase):
@@ -117,6 +117,13 @@ def evaluate_policy(
         results[name] = ev
     bar.close()
     return results
+
+
+def pad_iou_curves(curves, length: int | None = None) -> np.ndarray:
+    """IoU curves of unequal length as one array ``[n, length]`` (default: the longest): a trial that
+    stopped early, at success, keeps its last IoU for the folds it did not need."""
+    length = length or max(len(c) for c in curves)
+    return np.array([list(c) + [c[-1]] * (length - len(c)) for c in curves], dtype=float)
 
 
 def results_table(methods: dict[str, dict[str, GoalEvaluation]]) -> str:

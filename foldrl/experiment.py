@@ -34,6 +34,7 @@ import numpy as np
 
 from foldrl.collection import collect
 from foldrl.config import apply_overrides, config_to_dict
+from foldrl.evaluation import pad_iou_curves
 from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
 from foldrl.policies import GreedyFoldPolicy
 from foldrl.settings import CollectConfig, GridConfig
@@ -134,13 +135,12 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         res = methods[cfg.method]
         trials = cfg.eval.trials
         longest = max(len(t) for ev in res.values() for t in ev.iou)
-        # a success ends a trial: its last IoU holds for the folds it did not need
-        padded = {g: [t + [t[-1]] * (longest - len(t)) for t in ev.iou] for g, ev in res.items()}
+        padded = {g: pad_iou_curves(ev.iou, longest) for g, ev in res.items()}
         metrics = {
             "success_rate": float(np.mean([ev.success_count / trials for ev in res.values()])),
             **{f"success/{g}": ev.success_count for g, ev in res.items()},
             "trials": trials,
-            "iou_curve": [float(v) for v in np.mean([t for ts in padded.values() for t in ts], axis=0)],
+            "iou_curve": [float(v) for v in np.concatenate(list(padded.values())).mean(axis=0)],
             "iou_curves": {g: [float(v) for v in np.mean(ts, axis=0)] for g, ts in padded.items()},
             "train_steps": steps,
             "seconds": time.time() - start,

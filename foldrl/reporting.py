@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from foldrl.evaluation import GoalEvaluation  # noqa: E402
+from foldrl.evaluation import GoalEvaluation, pad_iou_curves  # noqa: E402
 
 __all__ = ["plot_iou_curves", "save_rollout_gif", "heatmap_overlay"]
 
@@ -27,10 +27,8 @@ def plot_iou_curves(methods: dict[str, dict[str, GoalEvaluation]], path: str | P
             ev = res.get(goal)
             if ev is None:
                 continue
-            width = max(len(c) for c in ev.iou)
-            # a trial that stopped at success keeps its last IoU for the remaining folds
-            padded = np.array([c + [c[-1]] * (width - len(c)) for c in ev.iou])
-            x = np.arange(width)
+            padded = pad_iou_curves(ev.iou)
+            x = np.arange(padded.shape[1])
             ax.plot(x, padded.mean(0), label=f"{method} ({ev.success_count}/{len(ev.successes)})")
             ax.fill_between(x, padded.min(0), padded.max(0), alpha=0.15)
         ax.set_title(goal, fontsize=9)

@@ -168,6 +168,8 @@ def _plot_iou(records: list[dict], varied: set[str], path: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from foldrl.evaluation import pad_iou_curves
+
     curves = defaultdict(list)
     for r in records:
         if r["state"] == "finished" and r.get("metrics") and r["metrics"].get("iou_curve"):
@@ -176,9 +178,8 @@ def _plot_iou(records: list[dict], varied: set[str], path: Path) -> bool:
         return False
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, cs in curves.items():
-        n = max(len(c) for c in cs)
-        c = np.mean([list(c) + [c[-1]] * (n - len(c)) for c in cs], axis=0)
-        ax.plot(range(n), c, marker="o", label=f"{name} ({len(cs)} runs)")
+        c = pad_iou_curves(cs).mean(axis=0)  # a run's curve ends where its trials all stopped
+        ax.plot(range(len(c)), c, marker="o", label=f"{name} ({len(cs)} runs)")
     ax.set_xticks(range(max(len(c) for cs in curves.values() for c in cs)))
     ax.set_xlabel("folds")
     ax.set_ylabel("IoU with the goal (mean over goals and trials)")
