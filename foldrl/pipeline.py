@@ -178,19 +178,11 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
 
 def pipeline_main(argv=None, method: str = "scaled") -> int:
     """Command-line entry of the dqn recipes: ``--key=value`` settings, presets, clear errors."""
-    import sys
+    from foldrl.cli import run_recipe
+    from foldrl.config import apply_overrides, parse_config
 
-    from foldrl.config import ConfigError, apply_overrides, parse_config
-    from foldrl.dataset import DatasetSettingsError
-
-    try:
+    def body():
         base = apply_overrides(PipelineConfig(), {"train.method": method})
-        cfg = parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py")
-        run_pipeline(cfg)
-    except (ConfigError, DatasetSettingsError, FileExistsError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("\ninterrupted: the dataset and the last checkpoint are saved; run the same command to resume", file=sys.stderr)
-        return 130
-    return 0
+        run_pipeline(parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py"))
+
+    return run_recipe(body)

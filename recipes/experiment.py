@@ -13,28 +13,15 @@ WANDB_MODE says otherwise). Under ``wandb agent`` the sweep's values arrive as `
 from __future__ import annotations
 
 import os
-import sys
 
-from foldrl.config import ConfigError, parse_config
-from foldrl.dataset import DatasetSettingsError
+from foldrl.cli import run_recipe
+from foldrl.config import parse_config
 from foldrl.experiment import EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
 
 
 def main(argv=None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    try:
-        cfg = parse_config(ExperimentConfig(), argv, EXPERIMENT_PRESETS, prog="recipes/experiment.py")
-        run_experiment(cfg)
-    except (ConfigError, DatasetSettingsError, FileExistsError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except ConnectionError as err:
-        print(f"error: {err}\nthe dataset and the last checkpoint are saved; run the same command to resume", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        print("\ninterrupted: the dataset and the last checkpoint are saved; run the same command to resume", file=sys.stderr)
-        return 130
-    return 0
+    return run_recipe(lambda: run_experiment(parse_config(ExperimentConfig(), argv, EXPERIMENT_PRESETS, prog="recipes/experiment.py")))
 
 
 if __name__ == "__main__":

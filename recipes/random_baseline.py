@@ -5,11 +5,11 @@
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from foldrl.config import ConfigError, parse_config
+from foldrl.cli import run_recipe
+from foldrl.config import parse_config
 from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
 from foldrl.settings import EnvConfig, GridConfig
 
@@ -24,21 +24,15 @@ class RandomBaselineConfig:
 
 
 def main(argv=None) -> int:
-    try:
+    def body():
         cfg = parse_config(RandomBaselineConfig(), argv, prog="recipes/random_baseline.py")
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    try:
         env = eval_env(cfg.env, cfg.eval)
         policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, oracle=cfg.eval.baselines)
         methods = evaluate_methods(env, policies, cfg.eval)
-    except (ValueError, ConnectionError) as err:  # bad env settings, a goal that cannot be made, a lost fold server
-        print(f"error: {err}", file=sys.stderr)
-        return 3 if isinstance(err, ConnectionError) else 2
-    header = f"Random policy on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
-    print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
-    return 0
+        header = f"Random policy on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
+        print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
+
+    return run_recipe(body, kept="nothing is lost (an evaluation keeps no state)")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,36 @@
+"""How every recipe ends: its exit code and a one-line message instead of a traceback.
+
+* bad settings or input (``ConfigError``, ``DatasetSettingsError``, ``FileExistsError``, any other
+  ``ValueError``, e.g. a goal that cannot be made): ``error: ...``, exit 2;
+* the fold server gone or refusing (``ConnectionError``, the hardware backend): exit 3;
+* Ctrl-C: exit 130.
+
+In the last two cases nothing collected is lost, and the message says what is kept and that
+running the same command resumes.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+from foldrl.config import ConfigError
+from foldrl.dataset import DatasetSettingsError
+
+__all__ = ["run_recipe"]
+
+
+def run_recipe(body: Callable[[], object], kept: str = "the dataset and the last checkpoint are saved") -> int:
+    """Run ``body`` (parse the settings, do the work, print the result); return the exit code."""
+    try:
+        body()
+    except (ConfigError, DatasetSettingsError, FileExistsError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except ConnectionError as err:
+        print(f"error: {err}\n{kept}; run the same command to resume", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: {kept}; run the same command to resume", file=sys.stderr)
+        return 130
+    return 0
