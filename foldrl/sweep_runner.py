@@ -195,11 +195,8 @@ class LocalSweep:
         finished = sum(1 for r in done.values() if r["state"] == "finished")
         if self.run_cap and finished + len(running) >= self.run_cap:
             return None
-        if self.method == "grid":
-            proposal = sweeps.next_run(self.config, runs)
-            return None if proposal is None else {k: v["value"] for k, v in proposal.config.items()}
-        proposal = sweeps.next_run(self.config, runs)
-        return {k: v["value"] for k, v in proposal.config.items()}
+        proposal = sweeps.next_run(self.config, runs)  # None: a grid is done
+        return None if proposal is None else {k: v["value"] for k, v in proposal.config.items()}
 
     def _launch(self, params: dict) -> _Running:
         rid = run_id(params)
@@ -282,4 +279,4 @@ class LocalSweep:
                 except subprocess.TimeoutExpired:
                     r.proc.kill()
             lock.close()
-        return {k: v for k, v in read_results(self.results_path).items()}
+        return read_results(self.results_path)
