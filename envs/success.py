@@ -8,10 +8,13 @@ images alike:
 1. **Registration.** The paper notes that raw IoU is sensitive to small offsets of the towel and
    needs registration. The current fabric mask is aligned to the goal's by the rigid motion that
    maximises mask IoU, searched over rotations within ``max_rotation_deg`` (grid of
-   ``rotation_step_deg``) with the translation for each rotation from phase correlation, capped at
-   ``max_shift_m``; no motion at all is always a candidate.
-2. **Mismatch map** on the aligned images: a pixel disagrees if it is fabric in one image and not
-   in the other, or fabric in both but with brightness (HSV value, averaged over the fabric within
+   ``rotation_step_deg``) with the translation for each rotation from phase correlation (plain and
+   Hann-windowed: the window keeps a towel cut by the view's border from pulling the estimate),
+   capped at ``max_shift_m``; no motion at all is always a candidate.
+2. **Mismatch map** on the aligned images, over the part of the view that the moved image still
+   covers (what the motion brings in from outside the camera's view was not observed, so it is not
+   counted as bare table): a pixel disagrees if it is fabric in one image and not in the other,
+   or fabric in both but with brightness (HSV value, averaged over the fabric within
    ``shade_blur_m``) differing by more than ``shade_tolerance``: stacked layers, hems and crease
    edges change brightness, so this is the layer-structure check.
 3. Disagreeing regions thinner than ``ignore_thinner_than_m`` are dropped (a morphological
@@ -141,25 +144,29 @@ class SuccessMeasure:
         ref = goal.work_mask.astype(np.float32)
         max_shift = self.max_shift_m / self.working_pixel_m
         identity = np.array([[1, 0, 0], [0, 1, 0]], np.float64)
+        hann = cv2.createHanningWindow((w, h), cv2.CV_32F)
         best = (mask_iou(cur > 0.5, goal.work_mask), identity, 0.0, (0.0, 0.0))
         n = int(math.floor(self.max_rotation_deg / self.rotation_step_deg + 1e-9))
         for k in range(-n, n + 1):
             angle = k * self.rotation_step_deg
             rot = cv2.getRotationMatrix2D(centre, angle, 1.0)
             rotated = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR) if k else cur
-            (dx, dy), _ = cv2.phaseCorrelate(ref, rotated)
-            norm = math.hypot(dx, dy)
-            if not math.isfinite(norm):
-                dx = dy = 0.0
-            elif norm > max_shift:
-                dx, dy = dx * max_shift / norm, dy * max_shift / norm
-            matrix = rot.copy()
-            matrix[0, 2] -= dx
-            matrix[1, 2] -= dy
-            moved = cv2.warpAffine(cur, matrix, (w, h), flags=cv2.INTER_LINEAR) > 0.5
-            iou = mask_iou(moved, goal.work_mask)
-            if iou > best[0]:
-                best = (iou, matrix, angle, (-dx, -dy))
+            # the plain estimate, and one with a Hann window: a towel cut by the view's border confuses the
+            # plain one (measured: 0.7 cm off for a 2.5 cm shift of the double triangle), the windowed one not
+            for window in (None, hann):
+                (dx, dy), _ = cv2.phaseCorrelate(ref, rotated, window)
+                norm = math.hypot(dx, dy)
+                if not math.isfinite(norm):
+                    dx = dy = 0.0
+                elif norm > max_shift:
+                    dx, dy = dx * max_shift / norm, dy * max_shift / norm
+                matrix = rot.copy()
+                matrix[0, 2] -= dx
+                matrix[1, 2] -= dy
+                moved = cv2.warpAffine(cur, matrix, (w, h), flags=cv2.INTER_LINEAR) > 0.5
+                iou = mask_iou(moved, goal.work_mask)
+                if iou > best[0]:
+                    best = (iou, matrix, angle, (-dx, -dy))
         return best[1], best[2], best[3]
 
     def score(self, pixels: np.ndarray, mask: np.ndarray, goal: GoalTemplate, camera: CameraModel) -> GoalScore:
@@ -174,12 +181,15 @@ class SuccessMeasure:
         matrix, angle, shift = self._register(cur_mask, goal)
         h, w = cur_mask.shape
         aligned = cv2.warpAffine(cur_mask, matrix, (w, h), flags=cv2.INTER_LINEAR) > 0.5
+        # where the moved image has no pixel (brought in from outside the camera's view) nothing was observed:
+        # it is left out of the comparison rather than counted as bare table
+        seen = cv2.warpAffine(np.ones((h, w), np.uint8), matrix, (w, h), flags=cv2.INTER_NEAREST) > 0
         value = cv2.warpAffine(cur_value, matrix, (w, h), flags=cv2.INTER_LINEAR)
         sigma = self.shade_blur_m / self.working_pixel_m
         value = _smoothed_value(value, aligned, sigma)
         goal_value = _smoothed_value(goal.work_value, goal.work_mask, sigma)
         both = aligned & goal.work_mask
-        differ = (aligned ^ goal.work_mask) | (both & (np.abs(value - goal_value) > self.shade_tolerance))
+        differ = seen & ((aligned ^ goal.work_mask) | (both & (np.abs(value - goal_value) > self.shade_tolerance)))
         differ = cv2.morphologyEx(differ.astype(np.uint8), cv2.MORPH_OPEN, self._kernel()).astype(bool)
         mismatch = float(differ.sum() / goal.work_mask.sum())
         return GoalScore(

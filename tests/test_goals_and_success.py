@@ -125,3 +125,32 @@ def test_a_goal_is_made_only_from_a_program_run_whose_folds_all_came_out_ok():
     # the recipes report it as a one-line error, as they do bad settings
     with pytest.raises(ValueError, match="off_towel"):
         make_goal(env, off, attempts=1)
+
+
+def test_a_goal_at_the_edge_of_the_view_is_not_failed_for_the_part_out_of_view(env):
+    """Registration moves the current image; what it brings in from outside the camera's view was not
+    observed, so it is left out of the comparison instead of counting as bare table. The double triangle
+    lies along the towel's left edge, 1.5 cm inside the view: the same fold 2.5 cm further left (part of
+    it out of view) is that goal, and a wrong fold there still is not."""
+    goal = run_program(env, "double_triangle")
+    measure = env.success_measure
+    template = measure.prepare(goal.pixels, None, env.camera)
+    px = env.camera.pixel_size
+    cols = np.nonzero(goal.fabric_mask.any(axis=0))[0]
+    assert cols.min() * px < 0.02  # the goal reaches within 2 cm of the view's left border
+    shift = int(round(0.025 / px))
+    table = goal.pixels[0, 0]
+
+    def shifted_left(pixels):
+        img = np.empty_like(pixels)
+        img[:, :-shift] = pixels[:, shift:]
+        img[:, -shift:] = table
+        return img, env.fabric_colour.mask(img)
+
+    img, mask = shifted_left(goal.pixels)
+    assert mask.sum() < 0.9 * goal.fabric_mask.sum()  # a tenth of the fabric and more left the view
+    score = measure.score(img, mask, template, env.camera)
+    assert score.success, score
+    wrong = run_program(env, "double_straight")
+    img, mask = shifted_left(wrong.pixels)
+    assert not measure.score(img, mask, template, env.camera).success
