@@ -302,15 +302,22 @@ class NewtonTowel:
 
     # ------------------------------------------------------------------ grasp
     def grasp(self, point: np.ndarray, radius: float, depth: float = 0.006) -> int:
-        """Attach the particles within ``radius`` (xy) of ``point`` and within ``depth`` below the
-        topmost of them to the gripper at ``point``; returns how many were grasped."""
+        """Attach the particles within ``radius`` (xy) of ``point`` that lie no more than ``depth`` below
+        it to the gripper at ``point``; returns how many were grasped.
+
+        ``point`` is the cloth's surface where the fingers close (the top layer under the pick), so every
+        layer within ``depth`` under it is pinched. Particles above it (a flap corner still standing up
+        beside the pick) do not move the cut: measuring "below the topmost particle nearby" instead let
+        one raised particle exclude the layers under the fingers, and a second fold then lifted a single
+        particle (seen in the double straight's second fold)."""
         q = self.positions()
         d = np.linalg.norm(q[:, :2] - np.asarray(point[:2]), axis=1)
         near = np.flatnonzero(d <= radius)
         if near.size == 0:
             near = np.array([int(np.argmin(d))])
-        top = q[near, 2].max()
-        picked = near[q[near, 2] >= top - depth]
+        picked = near[q[near, 2] >= float(point[2]) - depth]
+        if picked.size == 0:  # everything near lies deeper than the point: the top of it
+            picked = near[[int(np.argmax(q[near, 2]))]]
         picked = picked[np.argsort(d[picked])][:MAX_GRASPED]
         self._gripper_at = np.asarray(point, np.float64).copy()
         offsets = (q[picked] - self._gripper_at) * CM
