@@ -109,6 +109,35 @@ def test_unreachable_grasp_is_reported_not_raised(sim):
     np.testing.assert_allclose(sim.towel.positions(), q, atol=1e-6)
 
 
+def test_the_fingers_pinch_the_layers_under_them_not_only_a_raised_particle_beside(sim):
+    """Two layers (the towel's right half folded over the left), one particle of the upper layer raised
+    1.5 cm beside the pick, as a flap corner that stands up: the fingers close on the surface at the pick
+    and take both layers under them, that particle included. A layer more than 6 mm under that surface
+    (the lower one, with the upper lifted 1 cm) is not taken."""
+    sim.reset(reset_request(ResetMode.FLAT))
+    towel = sim.towel
+    q = towel.positions()
+    right = q[:, 0] > 1e-6
+    q[right, 0] *= -1.0  # mirrored onto the left half
+    q[right, 2] = 0.0045  # the upper layer
+    pick = np.array([-0.075, 0.135, 0.0045])
+    near = np.flatnonzero(np.linalg.norm(q[:, :2] - pick[:2], axis=1) <= 0.016)
+    assert right[near].any() and (~right[near]).any()  # both layers lie under the fingers
+    raised = near[right[near]][0]
+    q[raised, 2] = 0.015
+    towel.set_positions(q)
+    try:
+        held = set(towel.grasp(pick, 0.016) and towel.grasped.tolist())
+        assert held == set(near.tolist())
+        towel.release()
+        q[right, 2] = 0.012  # the upper layer 1 cm over the lower one, the fingers on it
+        towel.set_positions(q)
+        held = set(towel.grasp(pick + [0.0, 0.0, 0.0075], 0.016) and towel.grasped.tolist())
+        assert held == set(near[right[near]].tolist())
+    finally:
+        towel.release()
+
+
 def test_non_finite_cloth_is_flagged_and_the_env_recovers(sim):
     td = sim.reset(reset_request(ResetMode.FLAT))
     q = sim.towel.positions()
