@@ -60,8 +60,10 @@ def _min_jerk(a: float) -> float:
 
 class SapienClothFoldEnv(FoldEnv):
     """SAPIEN Panda + Newton towel. Extra arguments: ``cloth`` (a :class:`ClothConfig` or dict),
-    ``camera_height`` (m), ``overview_resolution`` (pixels of the overview camera, 0 for none) and
-    ``move_time`` (seconds of the carry for a 13 cm fold; longer folds take proportionally longer)."""
+    ``camera_height`` (m), ``overview_resolution`` (pixels of the overview camera, 0 for none),
+    ``move_time`` (seconds of the carry for a 13 cm fold; longer folds take proportionally longer),
+    ``lift_ratio`` (the carry's height over the crease per metre of fold, within 3-20 cm) and
+    ``grasp_radius`` (m, the fingers' footprint on the towel)."""
 
     backend_name = "sapien"
 
@@ -73,6 +75,7 @@ class SapienClothFoldEnv(FoldEnv):
         overview_resolution: int = 0,
         move_time: float = 0.9,
         lift_ratio: float = 0.4,
+        grasp_radius: float = GRASP_RADIUS,
         **kwargs,
     ) -> None:
         super().__init__(**kwargs)
@@ -85,8 +88,11 @@ class SapienClothFoldEnv(FoldEnv):
             raise ValueError(f"move_time must be in [0.2, 5] s, got {move_time!r}")
         if not (0.1 <= lift_ratio <= 1.0):
             raise ValueError(f"lift_ratio must be in [0.1, 1], got {lift_ratio!r}")
+        if not (0.005 <= grasp_radius <= 0.05):
+            raise ValueError(f"grasp_radius must be in [0.005, 0.05] m, got {grasp_radius!r}")
         self.move_time = float(move_time)
         self.lift_ratio = float(lift_ratio)
+        self.grasp_radius = float(grasp_radius)
         self.towel = NewtonTowel(cloth)
         self.scene = PandaClothScene(self.camera, camera_height=camera_height, overview_resolution=overview_resolution)
         self.timings: dict[str, float] = defaultdict(float)  # seconds spent per part, since construction
@@ -256,7 +262,7 @@ class SapienClothFoldEnv(FoldEnv):
         self._move_free(approach[0], approach[1], FINGER_OPEN, 0.3)
         self._move_free(approach[1], approach[1], 0.0, 0.2)  # close the fingers
         self._timed("robot", t0)
-        grasped = self.towel.grasp(pick, GRASP_RADIUS)
+        grasped = self.towel.grasp(pick, self.grasp_radius)
         if grasped == 0:
             return FoldStatus.GRASP_FAILED
         self._carry(carry, path, 0.0, turns)
@@ -333,7 +339,7 @@ class SapienClothFoldEnv(FoldEnv):
         path = [pick + (top - pick) * _min_jerk(i / lift_frames) + sway * math.sin(math.pi * i / lift_frames)
                 for i in range(1, lift_frames + 1)]
         path += [top] * int(round(0.3 / frame_dt))  # hang still before the drop
-        self.towel.grasp(pick, GRASP_RADIUS)
+        self.towel.grasp(pick, self.grasp_radius)
         plan = self._plan([(p, yaw) for p in path])
         t0 = time.perf_counter()
         for i, point in enumerate(path):

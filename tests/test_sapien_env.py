@@ -169,3 +169,10 @@ def test_soft_reset_drops_the_towel_somewhere_new(sim):
     assert np.isfinite(q).all() and np.abs(q[:, :2]).max() < 0.3
     assert 0.1 < first.mean() < flat.mean() - 0.05  # crumpled, partly folded onto itself
     assert (first ^ second).mean() > 0.02  # the landing differs between drops
+
+
+@pytest.mark.parametrize("setting", [{"move_time": 0.0}, {"lift_ratio": 2.0}, {"grasp_radius": 0.2}])
+def test_bad_motion_settings_are_refused_by_name(setting):
+    (name, value), = setting.items()
+    with pytest.raises(ValueError, match=f"{name} must be .*{value!r}"):
+        make_env("sapien", resolution=RES, **setting)

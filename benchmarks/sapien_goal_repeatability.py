@@ -1,0 +1,105 @@
+"""How repeatably the robot's goal programs reach their goals on the physical backend, side by side per setting.
+
+    python benchmarks/sapien_goal_repeatability.py                                  # defaults, d) e) f), seeds 0 and 1
+    python benchmarks/sapien_goal_repeatability.py --variants=default,lift0.5,move1.3
+    python benchmarks/sapien_goal_repeatability.py --goals=paper --seeds=1 --sheets=runs/repeatability
+
+For each variant and seed, one env (64 px) makes each goal with ``make_goal`` (the program from the
+exact flat start) and then runs the same program from ``--trials`` jittered flat starts (+-2 deg, +-4 mm),
+scoring each end state against the goal with the env's success measure -- the issue's bar is >= 9 of
+10 per goal. Prints one Markdown table: successes pooled over the seeds, and the worst mismatch. With
+``--sheets`` it also writes, per variant, seed and goal, a picture of the goal beside every trial's end.
+``tests/test_sapien_goals.py`` asserts the bar for the defaults (seed 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
+from envs.goals import GOALS, PAPER_GOALS, make_goal, run_program  # noqa: E402
+from envs.newton_cloth import ClothConfig  # noqa: E402
+from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
+
+VARIANTS: dict[str, tuple[str, dict, dict]] = {
+    # name: (what changes, ClothConfig overrides, env overrides)
+    "default": ("defaults", {}, {}),
+    "move1.3": ("slower carries: 1.3 s per 13 cm (default 0.9)", {}, {"move_time": 1.3}),
+    "lift0.5": ("carry height 0.5 x distance, a half circle about the crease (default 0.4)", {}, {"lift_ratio": 0.5}),
+    "grasp2.2": ("grasp radius 2.2 cm (default 1.6)", {}, {"grasp_radius": 0.022}),
+    "settle1": ("settle for up to 1 s (default 0.3 s)", {"settle_max": 1.0}, {}),
+    "table_mu6": ("table friction parameter 6 (default 2.5)", {"table_mu": 6.0}, {}),
+    "self_mu1": ("cloth-on-cloth friction 1.0 (default 0.4), table friction kept", {"self_mu": 1.0, "table_mu": 1.0}, {}),
+}
+
+
+def run(variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None) -> dict[str, list[float]]:
+    _, cloth_kw, env_kw = VARIANTS[variant]
+    env = make_env("sapien", resolution=64, seed=seed, cloth=ClothConfig(**cloth_kw), **env_kw)
+    out = {}
+    try:
+        for goal in goals:
+            made = make_goal(env, goal)
+            pictures, titles, mismatches = [upscale(made.pixels, 128)], ["goal"], []
+            for i in range(trials):
+                result = run_program(env, goal, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
+                mismatches.append(float(result.final["goal_mismatch"]))
+                pictures.append(upscale(result.pixels, 128))
+                titles.append(f"{i}: {mismatches[-1]:.3f}")
+            out[goal] = mismatches
+            print(f"  {variant} seed {seed} {goal}: " + " ".join(f"{m:.3f}" for m in mismatches), flush=True)
+            if sheets is not None:
+                sheets.mkdir(parents=True, exist_ok=True)
+                save_png(sheets / f"{variant}_seed{seed}_{goal}.png", image_sheet(pictures, titles, columns=6))
+    finally:
+        env.close()
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variants", default="default", help=f"comma-separated, from {sorted(VARIANTS)}")
+    ap.add_argument("--goals", default="triangle,double_straight,double_triangle", help="'paper' or goal names")
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--sheets", default="", help="folder for the goal-and-trials pictures (none if empty)")
+    args = ap.parse_args(argv)
+    variants = [v for v in args.variants.split(",") if v]
+    goals = list(PAPER_GOALS) if args.goals == "paper" else [g for g in args.goals.split(",") if g]
+    bad = [v for v in variants if v not in VARIANTS] + [g for g in goals if g not in GOALS]
+    if bad:
+        ap.error(f"unknown variants or goals {bad}; variants: {sorted(VARIANTS)}, goals: {sorted(GOALS)}")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+    except ValueError:
+        ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    if args.trials < 1:
+        ap.error(f"--trials must be >= 1, got {args.trials}")
+    sheets = Path(args.sheets) if args.sheets else None
+    start = time.time()
+    rows = []
+    for variant in variants:
+        pooled = {g: [] for g in goals}
+        for seed in seeds:
+            for goal, mismatches in run(variant, seed, goals, args.trials, sheets).items():
+                pooled[goal] += mismatches
+        rows.append((variant, pooled))
+    threshold = SuccessMeasure().max_mismatch  # the env's measure: the default
+    print(f"\nGoal programs from jittered flat starts, 64 px, seeds {seeds}, {args.trials} trials per seed; "
+          f"success: mismatch <= {threshold} ({platform.machine()}, {os.cpu_count()} CPUs, {time.time() - start:.0f} s)\n")
+    print("| variant | change | " + " | ".join(goals) + " |")
+    print("|---|---|" + "---|" * len(goals))
+    for variant, pooled in rows:
+        cells = [f"{sum(m <= threshold for m in ms)}/{len(ms)} (worst {max(ms):.2f})" for ms in pooled.values()]
+        print(f"| {variant} | {VARIANTS[variant][0]} | " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
