@@ -152,7 +152,7 @@ class SuccessMeasure:
             rot = cv2.getRotationMatrix2D(centre, angle, 1.0)
             rotated = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR) if k else cur
             # the plain estimate, and one with a Hann window: a towel cut by the view's border confuses the
-            # plain one (measured: 0.7 cm off for a 2.5 cm shift of the double triangle), the windowed one not
+            # plain one (measured: 2.1 cm off for a 2.5 cm shift of the double triangle), the windowed one not
             for window in (None, hann):
                 (dx, dy), _ = cv2.phaseCorrelate(ref, rotated, window)
                 norm = math.hypot(dx, dy)
