@@ -23,7 +23,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
-from envs.goals import GOALS, PAPER_GOALS, make_goal, run_program  # noqa: E402
+from envs.goals import GOALS, PAPER_GOALS, GoalProgramFailed, make_goal, run_program  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
 from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
 
@@ -36,6 +36,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "settle1": ("settle for up to 1 s (default 0.3 s)", {"settle_max": 1.0}, {}),
     "table_mu6": ("table friction parameter 6 (default 2.5)", {"table_mu": 6.0}, {}),
     "self_mu1": ("cloth-on-cloth friction 1.0 (default 0.4), table friction kept", {"self_mu": 1.0, "table_mu": 1.0}, {}),
+    "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
+    "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }
 
 
@@ -45,7 +47,12 @@ def run(variant: str, seed: int, goals: list[str], trials: int, sheets: Path | N
     out = {}
     try:
         for goal in goals:
-            made = make_goal(env, goal)
+            try:
+                made = make_goal(env, goal)
+            except GoalProgramFailed as err:  # no clean run to make the goal from: nothing to compare with
+                print(f"  {variant} seed {seed}: {err}", flush=True)
+                out[goal] = None
+                continue
             pictures, titles, mismatches = [upscale(made.pixels, 128)], ["goal"], []
             for i in range(trials):
                 result = run_program(env, goal, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
@@ -88,7 +95,7 @@ def main(argv=None) -> int:
         pooled = {g: [] for g in goals}
         for seed in seeds:
             for goal, mismatches in run(variant, seed, goals, args.trials, sheets).items():
-                pooled[goal] += mismatches
+                pooled[goal] = None if mismatches is None or pooled[goal] is None else pooled[goal] + mismatches
         rows.append((variant, pooled))
     threshold = SuccessMeasure().max_mismatch  # the env's measure: the default
     print(f"\nGoal programs from jittered flat starts, 64 px, seeds {seeds}, {args.trials} trials per seed; "
@@ -96,7 +103,8 @@ def main(argv=None) -> int:
     print("| variant | change | " + " | ".join(goals) + " |")
     print("|---|---|" + "---|" * len(goals))
     for variant, pooled in rows:
-        cells = [f"{sum(m <= threshold for m in ms)}/{len(ms)} (worst {max(ms):.2f})" for ms in pooled.values()]
+        cells = ["no goal (a fold of its program flagged)" if ms is None else
+                 f"{sum(m <= threshold for m in ms)}/{len(ms)} (worst {max(ms):.2f})" for ms in pooled.values()]
         print(f"| {variant} | {VARIANTS[variant][0]} | " + " | ".join(cells) + " |")
     return 0
 
