@@ -14,9 +14,6 @@ from __future__ import annotations
 import sys
 from typing import Callable
 
-from foldrl.config import ConfigError
-from foldrl.dataset import DatasetSettingsError
-
 __all__ = ["run_recipe"]
 
 
@@ -24,7 +21,7 @@ def run_recipe(body: Callable[[], object], kept: str = "the dataset and the last
     """Run ``body`` (parse the settings, do the work, print the result); return the exit code."""
     try:
         body()
-    except (ConfigError, DatasetSettingsError, FileExistsError, ValueError) as err:
+    except (FileExistsError, ValueError) as err:  # ConfigError and DatasetSettingsError are ValueErrors
         print(f"error: {err}", file=sys.stderr)
         return 2
     except ConnectionError as err:
