@@ -7,7 +7,9 @@
 For each variant and seed, one env (64 px) makes each goal with ``make_goal`` (the program from the
 exact flat start) and then runs the same program from ``--trials`` jittered flat starts (+-2 deg, +-4 mm),
 scoring each end state against the goal with the env's success measure -- the issue's bar is >= 9 of
-10 per goal. Prints one Markdown table: successes pooled over the seeds, and the worst mismatch. With
+10 per goal. Prints one Markdown table: successes pooled over the seeds, the worst mismatch, and the
+median seconds per fold of the trials (each program's wall time from its reset, over its folds; run
+variants in one command to compare them side by side). With
 ``--sheets`` it also writes, per variant, seed and goal, a picture of the goal beside every trial's end.
 ``tests/test_sapien_goals.py`` asserts the bar for the defaults (seed 1).
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -31,6 +34,7 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # name: (what changes, ClothConfig overrides, env overrides)
     "default": ("defaults", {}, {}),
     "move1.3": ("slower carries: 1.3 s per 13 cm (default 0.9)", {}, {"move_time": 1.3}),
+    "move0.7": ("faster carries: 0.7 s per 13 cm (default 0.9)", {}, {"move_time": 0.7}),
     "lift0.5": ("carry height 0.5 x distance, a half circle about the crease (default 0.4)", {}, {"lift_ratio": 0.5}),
     "grasp2.2": ("grasp radius 2.2 cm (default 1.6)", {}, {"grasp_radius": 0.022}),
     "settle1": ("settle for up to 1 s (default 0.3 s)", {"settle_max": 1.0}, {}),
@@ -41,7 +45,11 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
 }
 
 
-def run(variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None) -> dict[str, list[float]]:
+def run(
+    variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float]
+) -> dict[str, list[float] | None]:
+    """Each goal's trial mismatches (None: no goal could be made); appends each trial's seconds per fold
+    (wall time of the whole program from its reset, divided by its folds) to ``seconds_per_fold``."""
     _, cloth_kw, env_kw = VARIANTS[variant]
     env = make_env("sapien", resolution=64, seed=seed, cloth=ClothConfig(**cloth_kw), **env_kw)
     out = {}
@@ -55,7 +63,9 @@ def run(variant: str, seed: int, goals: list[str], trials: int, sheets: Path | N
                 continue
             pictures, titles, mismatches = [upscale(made.pixels, 128)], ["goal"], []
             for i in range(trials):
+                t0 = time.perf_counter()
                 result = run_program(env, goal, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
+                seconds_per_fold.append((time.perf_counter() - t0) / len(result.statuses))
                 mismatches.append(float(result.final["goal_mismatch"]))
                 pictures.append(upscale(result.pixels, 128))
                 titles.append(f"{i}: {mismatches[-1]:.3f}")
@@ -92,19 +102,22 @@ def main(argv=None) -> int:
     start = time.time()
     rows = []
     for variant in variants:
-        pooled = {g: [] for g in goals}
+        pooled, seconds = {g: [] for g in goals}, []
         for seed in seeds:
-            for goal, mismatches in run(variant, seed, goals, args.trials, sheets).items():
+            for goal, mismatches in run(variant, seed, goals, args.trials, sheets, seconds).items():
                 pooled[goal] = None if mismatches is None or pooled[goal] is None else pooled[goal] + mismatches
-        rows.append((variant, pooled))
+        rows.append((variant, pooled, seconds))
     threshold = SuccessMeasure().max_mismatch  # the env's measure: the default
     print(f"\nGoal programs from jittered flat starts, 64 px, seeds {seeds}, {args.trials} trials per seed; "
           f"success: mismatch <= {threshold} ({platform.machine()}, {os.cpu_count()} CPUs, {time.time() - start:.0f} s)\n")
-    print("| variant | change | " + " | ".join(goals) + " |")
-    print("|---|---|" + "---|" * len(goals))
-    for variant, pooled in rows:
+    print("| variant | change | " + " | ".join(goals) + " | s/fold (median of trials) | vs first |")
+    print("|---|---|" + "---|" * (len(goals) + 2))
+    first = statistics.median(rows[0][2]) if rows[0][2] else float("nan")
+    for variant, pooled, seconds in rows:
         cells = ["no goal (a fold of its program flagged)" if ms is None else
                  f"{sum(m <= threshold for m in ms)}/{len(ms)} (worst {max(ms):.2f})" for ms in pooled.values()]
+        median = statistics.median(seconds) if seconds else float("nan")
+        cells += [f"{median:.2f}", f"{median / first:.2f}x"]
         print(f"| {variant} | {VARIANTS[variant][0]} | " + " | ".join(cells) + " |")
     return 0
 

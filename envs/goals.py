@@ -1,10 +1,15 @@
 """The goal library: the paper's evaluation goals as *fold programs*.
 
-A fold program is a sequence of folds in workspace coordinates (metres, conventions of
-:mod:`envs.camera`), executed from the flat, centred towel. Running a program on any backend gives
-that backend's goal image and goal state (``make_goal``: ``run_program`` from the flat start, every
-fold required to come out OK). Programs are written for the paper's
-30 cm towel and scale with the env's ``towel_size``.
+A fold program is a sequence of folds in the flat towel's own frame (metres, axes of
+:mod:`envs.camera`, origin at the towel's centre), executed from a flat towel. ``run_program`` finds
+where the towel lies in the first observation (``envs.appearance.locate_flat_towel``: centre and turn,
+to well under a pixel) and places the program on it, as a person or a scripted robot folds the corner
+of the towel wherever the towel is: a program run in fixed workspace coordinates on a towel turned by
+2 deg moves the diagonal crease by about 7 mm at the corners, and on the physical backend the pick then
+holds other mesh particles, so the fold came out different (the triangle's strip along the crease, in
+``docs/sapien_backend.md``). Running a program on any backend gives that backend's goal image and goal
+state (``make_goal``: ``run_program`` from the flat start, every fold required to come out OK).
+Programs are written for the paper's 30 cm towel and scale with the env's ``towel_size``.
 
 Every fold picks an edge or a corner of the towel (the outermost layer there), which is how a robot
 makes a clean fold: the picked edge travels over the crease, the bisector of pick and place. An
@@ -38,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from envs.appearance import FlatTowelPose, locate_flat_towel
 from envs.base import FoldEnv, FoldStatus, ResetMode, fold_action, reset_request
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 
@@ -78,6 +84,13 @@ class Fold:
 
     def scaled(self, factor: float) -> "Fold":
         return Fold((self.pick[0] * factor, self.pick[1] * factor), self.angle, self.distance * factor)
+
+    def placed(self, pose: FlatTowelPose) -> "Fold":
+        """The fold on a towel lying at ``pose``: from the towel's frame to workspace coordinates."""
+        c, s = math.cos(pose.angle), math.sin(pose.angle)
+        x, y = self.pick
+        pick = (pose.x + c * x - s * y, pose.y + s * x + c * y)
+        return Fold(pick, (self.angle + pose.angle) % (2 * math.pi), self.distance)
 
 
 @dataclass(frozen=True)
@@ -184,19 +197,38 @@ class GoalResult:
     actions: list[torch.Tensor] = field(default_factory=list)
     statuses: list[FoldStatus] = field(default_factory=list)
     final: Any = None  # the last step's "next" tensordict
+    towel_pose: FlatTowelPose | None = None  # where the program was placed (None: workspace coordinates)
 
 
 def run_program(
-    env: FoldEnv, program: FoldProgram | str, *, reset: ResetMode | str = ResetMode.FLAT, goal_pixels=None
+    env: FoldEnv,
+    program: FoldProgram | str,
+    *,
+    reset: ResetMode | str = ResetMode.FLAT,
+    goal_pixels=None,
+    locate: bool = True,
 ) -> GoalResult:
     """Reset the env (``reset``; FLAT for goal images), then execute ``program`` fold by fold.
 
-    ``goal_pixels`` sets the episode's goal, so the steps report success against it.
+    ``goal_pixels`` sets the episode's goal, so the steps report success against it. With ``locate``
+    (the default) the program is placed on the towel as the first observation shows it (a flat towel
+    of ``env.towel_size`` is required: a ``ValueError`` otherwise); ``locate=False`` runs it in fixed
+    workspace coordinates, as if the towel lay exactly centred and square.
     """
     program = get_goal(program) if isinstance(program, str) else program
     td = env.reset(reset_request(reset, goal_pixels))
     result = GoalResult(program, td["pixels"].numpy(), td["fabric_mask"].numpy(), {}, [td["pixels"].numpy()])
-    for fold in program.for_towel(env.towel_size):
+    folds = program.for_towel(env.towel_size)
+    if locate:
+        result.towel_pose = locate_flat_towel(result.fabric_mask, env.camera, env.towel_size)
+        if result.towel_pose is None:
+            raise ValueError(
+                f"goal {program.name!r}: the first observation (reset {ResetMode.parse(reset).name}) shows no flat "
+                f"{env.towel_size} m square towel to place the fold program on; run_program(..., locate=False) "
+                "runs it in workspace coordinates instead"
+            )
+        folds = tuple(fold.placed(result.towel_pose) for fold in folds)
+    for fold in folds:
         td["action"] = fold_to_action(env, fold)
         td = env.step(td)["next"]
         result.actions.append(fold_to_action(env, fold))

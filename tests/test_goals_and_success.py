@@ -6,7 +6,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs import FoldStatus, ResetMode, SuccessMeasure, make_env
+from envs import FoldStatus, ResetMode, SuccessMeasure, make_env, reset_request
+from envs.appearance import locate_flat_towel
 from envs.goals import (
     GOALS, PAPER_GOALS, TEST_TIME_GOALS, Fold, FoldProgram, GoalProgramFailed, get_goal, make_goal, run_program, save_goal_sheet,
 )
@@ -154,3 +155,56 @@ def test_a_goal_at_the_edge_of_the_view_is_not_failed_for_the_part_out_of_view(e
     wrong = run_program(env, "double_straight")
     img, mask = shifted_left(wrong.pixels)
     assert not measure.score(img, mask, template, env.camera).success
+
+
+def rigid_pose(before: np.ndarray, after: np.ndarray) -> tuple[float, np.ndarray]:
+    """The turn (radians) and centre shift that carry the points ``before`` (xy) onto ``after`` (2-D Kabsch)."""
+    a, b = before - before.mean(axis=0), after - after.mean(axis=0)
+    h = a.T @ b
+    return math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1]), after.mean(axis=0) - before.mean(axis=0)
+
+
+def test_a_flat_towel_is_located_to_under_a_pixel(env):
+    """From the fabric mask alone (64 px: 5.2 mm a pixel), the jittered flat towel's turn and centre."""
+    env.reset(reset_request(ResetMode.FLAT))
+    flat = env.get_state()["fabric"]["xy"]
+    errors = []
+    for _ in range(12):
+        td = env.reset(reset_request(ResetMode.FLAT_JITTERED))
+        angle, shift = rigid_pose(flat, env.get_state()["fabric"]["xy"])
+        pose = locate_flat_towel(td["fabric_mask"].numpy(), env.camera, env.towel_size)
+        assert pose is not None and pose.misfit < 0.02
+        errors.append((abs(math.degrees(pose.angle - angle)), abs(pose.x - shift[0]), abs(pose.y - shift[1])))
+    errors = np.array(errors)
+    assert errors[:, 0].max() < 0.5 and errors[:, 1:].max() < 0.0015, errors
+    # a folded or crumpled towel is no flat square: nothing to place a program on
+    folded = run_program(env, "triangle")
+    assert locate_flat_towel(folded.fabric_mask, env.camera, env.towel_size) is None
+    crumpled = env.reset(reset_request(ResetMode.SOFT))["fabric_mask"].numpy()
+    assert locate_flat_towel(crumpled, env.camera, env.towel_size) is None
+    assert locate_flat_towel(np.zeros_like(crumpled), env.camera, env.towel_size) is None
+
+
+def test_programs_are_placed_on_the_towel_where_it_lies():
+    """With twice the default jitter (4 deg, 8 mm) the programs in fixed workspace coordinates miss the
+    corners they are written for; placed on the located towel they make their goals."""
+    env = make_env("ideal", resolution=RES, seed=0, flat_jitter_deg=4.0, flat_jitter_m=0.008)
+    for name in ("four_corners_inward", "double_triangle"):
+        goal = make_goal(env, name)
+        assert goal.towel_pose is not None and abs(goal.towel_pose.angle) < 1e-6  # the exact flat start
+        runs = {
+            locate: [run_program(env, name, reset=ResetMode.FLAT_JITTERED, goal_pixels=goal.pixels, locate=locate)
+                     for _ in range(10)]
+            for locate in (False, True)
+        }
+        fixed = sum(bool(r.final["success"]) for r in runs[False])
+        placed = sum(bool(r.final["success"]) for r in runs[True])
+        assert placed == 10 and fixed <= 6, (name, fixed, placed)
+        for r in runs[True]:  # the first pick follows the towel's corner
+            c, s = math.cos(r.towel_pose.angle), math.sin(r.towel_pose.angle)
+            x, y = GOALS[name].folds[0].pick
+            row, col = env.camera.world_to_pixel(r.towel_pose.x + c * x - s * y, r.towel_pose.y + s * x + c * y)
+            assert r.actions[0][:2].tolist() == pytest.approx([float(row), float(col)], abs=1e-4)
+    with pytest.raises(ValueError, match=r"goal 'triangle'.*reset SOFT.*no flat 0.3 m square towel.*locate=False"):
+        run_program(env, "triangle", reset=ResetMode.SOFT)
+    assert len(run_program(env, "triangle", reset=ResetMode.SOFT, locate=False).statuses) == 1

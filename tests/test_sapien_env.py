@@ -10,6 +10,7 @@ import pytest
 from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
+from envs.appearance import locate_flat_towel
 from envs.goals import fold_to_action, get_goal
 
 from conftest import RES
@@ -42,6 +43,22 @@ def test_flat_towel_fills_the_expected_pixels(sim):
     assert abs(rows.min() - edge) <= 1.0 and abs(cols.min() - edge) <= 1.0
     assert abs((RES - 1 - rows.max()) - edge) <= 1.0 and abs((RES - 1 - cols.max()) - edge) <= 1.0
     assert mask.mean() == pytest.approx((0.30 / 0.33) ** 2, abs=0.03)
+
+
+def test_the_rendered_flat_towel_is_located_to_under_a_pixel(sim):
+    """The goal programs are placed on the towel where the wrist camera sees it: its turn and centre from
+    the SAPIEN render's fabric mask (64 px), against the simulated particles."""
+    sim.reset(reset_request(ResetMode.FLAT))
+    rest = sim.towel.positions()[:, :2]
+    for _ in range(4):
+        td = sim.reset(reset_request(ResetMode.FLAT_JITTERED))
+        q = sim.towel.positions()[:, :2]
+        h = (rest - rest.mean(axis=0)).T @ (q - q.mean(axis=0))
+        angle = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+        pose = locate_flat_towel(td["fabric_mask"].numpy(), sim.camera, sim.towel_size)
+        assert pose is not None
+        assert abs(math.degrees(pose.angle - angle)) < 0.4, (pose, math.degrees(angle))
+        assert np.hypot(pose.x - q[:, 0].mean(), pose.y - q[:, 1].mean()) < 0.001, (pose, q.mean(axis=0))
 
 
 def test_a_real_fold_moves_the_mask_the_way_the_fold_says(sim):
