@@ -40,6 +40,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "settle1": ("settle for up to 1 s (default 0.3 s)", {"settle_max": 1.0}, {}),
     "table_mu6": ("table friction parameter 6 (default 2.5)", {"table_mu": 6.0}, {}),
     "self_mu1": ("cloth-on-cloth friction 1.0 (default 0.4), table friction kept", {"self_mu": 1.0, "table_mu": 1.0}, {}),
+    "self_mu0.8": ("cloth-on-cloth friction 0.8 (default 0.4), table friction kept", {"self_mu": 0.8, "table_mu": 1.25}, {}),
+    "bend1": ("bending stiffness 1 (default 5)", {"bend_ke": 1.0}, {}),
     "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }

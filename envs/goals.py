@@ -59,6 +59,7 @@ __all__ = [
     "get_goal",
     "GoalProgramFailed",
     "make_goal",
+    "place_program",
     "run_program",
     "save_goal_sheet",
 ]
@@ -200,6 +201,19 @@ class GoalResult:
     towel_pose: FlatTowelPose | None = None  # where the program was placed (None: workspace coordinates)
 
 
+def place_program(
+    env: FoldEnv, program: FoldProgram | str, fabric_mask: np.ndarray
+) -> tuple[tuple[Fold, ...], FlatTowelPose | None]:
+    """``program``'s folds for ``env``'s towel, placed on the flat towel that ``fabric_mask`` shows, and
+    its pose; the folds in workspace coordinates and ``None`` when the mask shows no flat towel."""
+    program = get_goal(program) if isinstance(program, str) else program
+    folds = program.for_towel(env.towel_size)
+    pose = locate_flat_towel(np.asarray(fabric_mask, bool), env.camera, env.towel_size)
+    if pose is None:
+        return folds, None
+    return tuple(fold.placed(pose) for fold in folds), pose
+
+
 def run_program(
     env: FoldEnv,
     program: FoldProgram | str,
@@ -220,14 +234,13 @@ def run_program(
     result = GoalResult(program, td["pixels"].numpy(), td["fabric_mask"].numpy(), {}, [td["pixels"].numpy()])
     folds = program.for_towel(env.towel_size)
     if locate:
-        result.towel_pose = locate_flat_towel(result.fabric_mask, env.camera, env.towel_size)
+        folds, result.towel_pose = place_program(env, program, result.fabric_mask)
         if result.towel_pose is None:
             raise ValueError(
                 f"goal {program.name!r}: the first observation (reset {ResetMode.parse(reset).name}) shows no flat "
                 f"{env.towel_size} m square towel to place the fold program on; run_program(..., locate=False) "
                 "runs it in workspace coordinates instead"
             )
-        folds = tuple(fold.placed(result.towel_pose) for fold in folds)
     for fold in folds:
         td["action"] = fold_to_action(env, fold)
         td = env.step(td)["next"]

@@ -21,26 +21,32 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from envs import FoldEnv, ResetMode, reset_request
-from envs.goals import GOALS, fold_to_action, get_goal, make_goal
+from envs.goals import GOALS, fold_to_action, get_goal, make_goal, place_program
 from envs.pictures import draw_fold_arrow, upscale
 
 __all__ = ["OracleProgramPolicy", "GoalEvaluation", "goal_images", "evaluate_policy", "pad_iou_curves", "results_table"]
 
 
 class OracleProgramPolicy(TensorDictModuleBase):
-    """Replays a goal's fold program (fold k at the k-th step after reset, then repeats the last)."""
+    """Replays a goal's fold program (fold k at the k-th step after reset, then repeats the last), placed
+    on the towel as the episode's first observation shows it, as ``run_program`` does (in workspace
+    coordinates when that observation shows no flat towel)."""
 
-    in_keys = ["fold_count"]
+    in_keys = ["fold_count", "fabric_mask"]
     out_keys = ["action"]
 
     def __init__(self, env: FoldEnv, goal: str) -> None:
         super().__init__()
-        folds = get_goal(goal).for_towel(env.towel_size)
-        self.actions = [fold_to_action(env, f) for f in folds]
+        self.env, self.goal = env, get_goal(goal)
+        self.actions: list = []
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        k = min(int(tensordict["fold_count"].reshape(-1)[0]), len(self.actions) - 1)
-        tensordict.set("action", self.actions[k].clone())
+        k = int(tensordict["fold_count"].reshape(-1)[0])
+        if k == 0 or not self.actions:  # a new episode: place the program on the towel where it lies
+            mask = tensordict["fabric_mask"].reshape(tensordict["fabric_mask"].shape[-2:]).cpu().numpy()
+            folds, _ = place_program(self.env, self.goal, mask)
+            self.actions = [fold_to_action(self.env, f) for f in folds]
+        tensordict.set("action", self.actions[min(k, len(self.actions) - 1)].clone())
         return tensordict
 
 

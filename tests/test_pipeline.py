@@ -30,6 +30,15 @@ def test_oracle_reaches_every_goal_under_the_protocol():
         assert ev.iou[0][-1] > ev.iou[0][0] or ev.iou[0][0] > 0.9
 
 
+def test_the_oracle_places_its_program_on_the_towel_where_it_lies():
+    """With twice the default jitter the programs in fixed workspace coordinates miss their corners
+    (``tests/test_goals_and_success.py``); the oracle reads the towel's pose from the first observation."""
+    env = make_env("ideal", resolution=64, seed=0, flat_jitter_deg=4.0, flat_jitter_m=0.008)
+    goals = ["four_corners_inward", "double_triangle"]
+    res = evaluate_policy(env, lambda goal: OracleProgramPolicy(env, goal), goals=goals, trials=10, progress=False)
+    assert {goal: ev.success_count for goal, ev in res.items()} == {goal: 10 for goal in goals}
+
+
 def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     out, data = tmp_path / "run", tmp_path / "data"
     args = ["recipes/dqn_scaled.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}", *QUIET]
