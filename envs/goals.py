@@ -5,9 +5,9 @@ A fold program is a sequence of folds in the flat towel's own frame (metres, axe
 where the towel lies in the first observation (``envs.appearance.locate_flat_towel``: centre and turn,
 to well under a pixel) and places the program on it, as a person or a scripted robot folds the corner
 of the towel wherever the towel is: a program run in fixed workspace coordinates on a towel turned by
-2 deg moves the diagonal crease by about 7 mm at the corners, and on the physical backend the pick then
-holds other mesh particles, so the fold came out different (the triangle's strip along the crease, in
-``docs/sapien_backend.md``). Running a program on any backend gives that backend's goal image and goal
+2 deg turns the diagonal crease against the towel, about 7 mm at the corners (on the physical
+backend the triangle then missed its goal in 5 of 20 trials by a strip along the crease, and in none
+of 20 placed: ``docs/sapien_backend.md``). Running a program on any backend gives that backend's goal image and goal
 state (``make_goal``: ``run_program`` from the flat start, every fold required to come out OK).
 Programs are written for the paper's 30 cm towel and scale with the env's ``towel_size``.
 
@@ -239,7 +239,7 @@ def run_program(
             raise ValueError(
                 f"goal {program.name!r}: the first observation (reset {ResetMode.parse(reset).name}) shows no flat "
                 f"{env.towel_size} m square towel to place the fold program on; run_program(..., locate=False) "
-                "runs it in workspace coordinates instead"
+                "(and make_goal) runs it in workspace coordinates instead"
             )
     for fold in folds:
         td["action"] = fold_to_action(env, fold)
@@ -259,19 +259,21 @@ class GoalProgramFailed(ValueError):
     A ``ValueError``, so the recipes report it as a one-line error (exit 2) like other bad settings."""
 
 
-def make_goal(env: FoldEnv, program: FoldProgram | str, attempts: int = 3) -> GoalResult:
+def make_goal(env: FoldEnv, program: FoldProgram | str, attempts: int = 3, *, locate: bool = True) -> GoalResult:
     """A goal image and state: ``program`` run from the exact flat start, every fold ``OK``.
 
     A fold the env flags (``SIM_UNSTABLE``: the towel was reset to flat; ``UNREACHABLE``; ...) would
     make a goal of something else -- on the physical backend a flat towel once stood in for the
     double-straight goal that way. Such a run is repeated from a jittered flat start (the env's small
-    rotation/offset, which the success measure's registration absorbs), ``attempts`` runs in all;
-    then :class:`GoalProgramFailed` names the goal and every run's statuses."""
+    rotation/offset: the program is placed on the towel where it lies, and the success measure's
+    registration absorbs the motion), ``attempts`` runs in all; then :class:`GoalProgramFailed` names
+    the goal and every run's statuses. ``locate`` as in :func:`run_program`."""
     if attempts < 1:
         raise ValueError(f"attempts must be >= 1, got {attempts!r}")
     tried = []
     for i in range(attempts):
-        result = run_program(env, program, reset=ResetMode.FLAT if i == 0 else ResetMode.FLAT_JITTERED)
+        reset = ResetMode.FLAT if i == 0 else ResetMode.FLAT_JITTERED
+        result = run_program(env, program, reset=reset, locate=locate)
         if all(s == FoldStatus.OK for s in result.statuses):
             return result
         tried.append([s.name for s in result.statuses])
