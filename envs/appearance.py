@@ -1,4 +1,5 @@
-"""How the towel and the table look, and the colour mask that finds the towel in an RGB image.
+"""How the towel and the table look, the colour mask that finds the towel in an RGB image, and where
+a flat towel lies in that mask (``locate_flat_towel``, which places the goal programs on the towel).
 
 Every backend renders (or, on the robot, buys) a towel of a saturated blue on a low-saturation table,
 so one colour rule finds the fabric in any of their images: hue in the blue band, saturation well
@@ -84,7 +85,8 @@ def locate_flat_towel(mask: np.ndarray, camera, side: float, max_misfit: float =
     sample is given to the nearest side of the guess (the corners left out), and two pairs of parallel
     lines are fitted to them by least squares: their common direction is the turn, their midlines the
     centre. The outline's hundreds of samples average the pixel steps out, so the estimate is good to
-    well under a pixel (about 0.5 mm and 0.3 deg on the 64 px renders; measured in
+    well under a pixel: on the 64 px SAPIEN render within 0.22 deg and 0.35 mm of the simulated
+    particles in 12 jittered starts (asserted in ``tests/test_sapien_env.py``; the analytic env's in
     ``tests/test_goals_and_success.py``). ``None`` when the mask is not a flat square of about that size:
     sides more than 7 % off, or more than ``max_misfit`` of the square's pixels disagreeing with the mask
     (a crumpled or folded towel, or one partly out of view)."""
