@@ -232,8 +232,9 @@ def run_program(
     program = get_goal(program) if isinstance(program, str) else program
     td = env.reset(reset_request(reset, goal_pixels))
     result = GoalResult(program, td["pixels"].numpy(), td["fabric_mask"].numpy(), {}, [td["pixels"].numpy()])
-    folds = program.for_towel(env.towel_size)
-    if locate:
+    if not locate:
+        folds = program.for_towel(env.towel_size)
+    else:
         folds, result.towel_pose = place_program(env, program, result.fabric_mask)
         if result.towel_pose is None:
             raise ValueError(

@@ -1,3 +1,4 @@
+import math
 import os
 
 import numpy as np
@@ -15,6 +16,13 @@ def env():
     e = make_env("ideal", resolution=RES, seed=0)
     yield e
     e.close()
+
+
+def rigid_pose(before: np.ndarray, after: np.ndarray) -> tuple[float, np.ndarray]:
+    """The turn (radians) and centre shift that carry the points ``before`` (xy) onto ``after`` (2-D Kabsch)."""
+    a, b = before - before.mean(axis=0), after - after.mean(axis=0)
+    h = a.T @ b
+    return math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1]), after.mean(axis=0) - before.mean(axis=0)
 
 
 def value(img: np.ndarray) -> np.ndarray:

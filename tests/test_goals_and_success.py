@@ -13,7 +13,7 @@ from envs.goals import (
 )
 from foldrl.success_calibration import calibrate_success
 
-from conftest import RES
+from conftest import RES, rigid_pose
 
 
 def test_library_has_the_paper_goals_and_test_time_goals():
@@ -155,13 +155,6 @@ def test_a_goal_at_the_edge_of_the_view_is_not_failed_for_the_part_out_of_view(e
     wrong = run_program(env, "double_straight")
     img, mask = shifted_left(wrong.pixels)
     assert not measure.score(img, mask, template, env.camera).success
-
-
-def rigid_pose(before: np.ndarray, after: np.ndarray) -> tuple[float, np.ndarray]:
-    """The turn (radians) and centre shift that carry the points ``before`` (xy) onto ``after`` (2-D Kabsch)."""
-    a, b = before - before.mean(axis=0), after - after.mean(axis=0)
-    h = a.T @ b
-    return math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1]), after.mean(axis=0) - before.mean(axis=0)
 
 
 def test_a_flat_towel_is_located_to_under_a_pixel(env):

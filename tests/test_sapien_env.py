@@ -13,7 +13,7 @@ from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
 from envs.appearance import locate_flat_towel
 from envs.goals import fold_to_action, get_goal
 
-from conftest import RES
+from conftest import RES, rigid_pose
 
 
 @pytest.fixture(scope="module")
@@ -52,13 +52,11 @@ def test_the_rendered_flat_towel_is_located_to_under_a_pixel(sim):
     rest = sim.towel.positions()[:, :2]
     for _ in range(4):
         td = sim.reset(reset_request(ResetMode.FLAT_JITTERED))
-        q = sim.towel.positions()[:, :2]
-        h = (rest - rest.mean(axis=0)).T @ (q - q.mean(axis=0))
-        angle = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+        angle, shift = rigid_pose(rest, sim.towel.positions()[:, :2])
         pose = locate_flat_towel(td["fabric_mask"].numpy(), sim.camera, sim.towel_size)
         assert pose is not None
         assert abs(math.degrees(pose.angle - angle)) < 0.4, (pose, math.degrees(angle))
-        assert np.hypot(pose.x - q[:, 0].mean(), pose.y - q[:, 1].mean()) < 0.001, (pose, q.mean(axis=0))
+        assert np.hypot(pose.x - shift[0], pose.y - shift[1]) < 0.001, (pose, shift)
 
 
 def test_a_real_fold_moves_the_mask_the_way_the_fold_says(sim):
