@@ -8,7 +8,9 @@ Each variant runs the same fold programs (triangle, double straight, double tria
 13-26 cm, single and multi-layer) from flat resets in one process on one CPU thread, and reports the
 median wall time per fold, where it went (cloth while carried, settle, IK, robot motion, render), and
 the quality: the fabric-mask IoU of each program's end state against the analytic env's (which folds
-exactly). The first picture's shader compile and the kernels' compile are outside the timings.
+exactly), and the peak edge stretch while the towel hangs from the fingers (``NewtonTowel.carry_stretch``:
+cloth barely stretches, so a long edge there is the solver lagging behind the pull). The first
+picture's shader compile and the kernels' compile are outside the timings.
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ PROGRAMS = ("triangle", "double_straight", "double_triangle")
 
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # name: (what changes, ClothConfig overrides, env overrides)
-    "default": ("defaults (11x11 + cell centres, dt 3.33 ms, 4 iterations, settle on p98 speed)", {}, {}),
-    "iterations3": ("3 VBD iterations", {"iterations": 3}, {}),
-    "dt5ms": ("dt 5 ms", {"substep": 1 / 200}, {}),
+    "default": ("defaults (11x11 + cell centres, dt 1.67 ms, 3 iterations, settle on p98 speed)", {}, {}),
+    "sub3.3_it4": ("dt 3.33 ms, 4 iterations (the defaults before 2026-12-15)",
+                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4}, {}),
+    "iterations2": ("2 VBD iterations", {"iterations": 2}, {}),
     "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
     "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
     "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
@@ -59,7 +62,7 @@ def run_variant(name: str, resolution: int, reference: dict[str, np.ndarray]) ->
     env = make_env("sapien", resolution=resolution, cloth=ClothConfig(**cloth_kw), seed=0, **env_kw)
     env.reset(reset_request("flat"))  # shader compile and first frame, outside the timings
     env.timings.clear()
-    fold_times, ious = [], {}
+    fold_times, ious, stretch = [], {}, {}
     for program in PROGRAMS:
         td = env.reset(reset_request("flat"))
         for fold in get_goal(program).for_towel(env.towel_size):
@@ -67,12 +70,14 @@ def run_variant(name: str, resolution: int, reference: dict[str, np.ndarray]) ->
             t = time.perf_counter()
             td = env.step(td)["next"]
             fold_times.append(time.perf_counter() - t)
+            stretch[program] = max(stretch.get(program, 1.0), env.towel.carry_stretch)
         mask, ref = td["fabric_mask"].numpy(), reference[program]
         ious[program] = float((mask & ref).sum() / max(1, (mask | ref).sum()))
     n = len(fold_times)
     split = {k: env.timings.get(k, 0.0) / n for k in ("cloth", "settle", "ik", "robot", "render")}
     env.close()
-    return {"median": statistics.median(fold_times), "max": max(fold_times), "split": split, "iou": ious}
+    return {"median": statistics.median(fold_times), "max": max(fold_times), "split": split, "iou": ious,
+            "stretch": stretch}
 
 
 def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> float:
@@ -118,14 +123,15 @@ def main() -> None:
     base = dict(rows).get("default")
     print()
     print("| variant | change | s/fold (median) | max | vs default | cloth carried | settle | IK | robot | render |"
-          " IoU vs analytic (tri / dbl straight / dbl tri) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          " IoU vs analytic (tri / dbl straight / dbl tri) | peak stretch while carried (same) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, r in rows:
         s = r["split"]
         ratio = f"{r['median'] / base['median']:.2f}x" if base else "-"
         iou = " / ".join(f"{r['iou'][p]:.2f}" for p in PROGRAMS)
+        peak = " / ".join(f"{r['stretch'][p]:.2f}" for p in PROGRAMS)
         print(f"| {name} | {VARIANTS[name][0]} | {r['median']:.2f} | {r['max']:.2f} | {ratio} | {s['cloth']:.2f} |"
-              f" {s['settle']:.2f} | {s['ik']:.3f} | {s['robot']:.3f} | {s['render']:.3f} | {iou} |")
+              f" {s['settle']:.2f} | {s['ik']:.3f} | {s['robot']:.3f} | {s['render']:.3f} | {iou} | {peak} |")
     if args.parallel:
         one = parallel_rate(1, args.resolution)
         many = parallel_rate(args.parallel, args.resolution)

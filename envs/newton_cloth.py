@@ -5,8 +5,10 @@ and return metres in the table frame: ``x, y`` on the table top centred on the w
 from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
-an odd particle grid (folds along triangle edges), a 3.33 ms substep with self-contact detected
-before and after the solver's initialisation, few VBD iterations, the VBD colouring without bending
+an odd particle grid (folds along triangle edges), a 1.67 ms substep with self-contact detected
+before and after the solver's initialisation, 3 VBD iterations (half the substep with one iteration
+fewer than 3.33 ms x 4: the towel then follows the fingers instead of stretching 1.5-1.8x behind them,
+and the four-layer goals repeat), the VBD colouring without bending
 constraints, Warp graph capture of one frame of substeps (CPU too), and settle detection on the 98th
 percentile of particle speed instead of a fixed settle time.
 
@@ -35,9 +37,9 @@ class ClothConfig:
     size: float = 0.30
     particles_per_side: int = 11  # grid vertices per side; every cell also has a centre vertex
     mass: float = 0.06  # kg, a small cotton towel
-    substep: float = 1.0 / 300.0
-    substeps_per_frame: int = 10
-    iterations: int = 4
+    substep: float = 1.0 / 600.0
+    substeps_per_frame: int = 20  # one frame: 33 ms
+    iterations: int = 3
     self_contact_margin: float = 0.0025
     self_contact_gap: float = 0.00125
     particle_radius: float = 0.002
@@ -224,6 +226,9 @@ class NewtonTowel:
         self._grasped = np.zeros(0, np.int64)
         self._grasp_offsets0 = np.zeros((0, 3))
         self._gripper_at = np.zeros(3)
+        # the longest edge over its rest length seen while something was grasped, since the last grasp:
+        # a quality measure of the carry (few VBD iterations under-resolve the pull of the fingers)
+        self.carry_stretch = 1.0
         self.time = 0.0
         self._graph = None
         self._capture()
@@ -285,6 +290,8 @@ class NewtonTowel:
             self.solver.rebuild_bvh(self.state_0)
             wp.capture_launch(self._graph)
         self.time += self.config.frame_dt
+        if self._grasped.size:
+            self.carry_stretch = max(self.carry_stretch, self.edge_stretch())
 
     def settle(self, on_frame=None) -> float:
         """Step until the towel rests (98th percentile speed below the threshold) or the cap; seconds
@@ -322,6 +329,7 @@ class NewtonTowel:
         self._gripper_at = np.asarray(point, np.float64).copy()
         offsets = (q[picked] - self._gripper_at) * CM
         self._set_grasp(picked, offsets)
+        self.carry_stretch = 1.0
         return int(picked.size)
 
     def release(self) -> None:
@@ -376,15 +384,19 @@ class NewtonTowel:
         self.set_positions(q)
         self.time = 0.0
 
+    def edge_stretch(self) -> float:
+        """The longest mesh edge over its rest length, now."""
+        q = self.positions()
+        return float((np.linalg.norm(q[self.edges[:, 0]] - q[self.edges[:, 1]], axis=1) / self._rest_edge_len).max())
+
     def health(self, box_half: float, height: float = 0.6) -> ClothHealth:
         q = self.positions()
         finite = bool(np.isfinite(q).all())
         if not finite:
             return ClothHealth(False, math.inf, math.inf, False)
-        stretch = np.linalg.norm(q[self.edges[:, 0]] - q[self.edges[:, 1]], axis=1) / self._rest_edge_len
         inside = bool((np.abs(q[:, :2]) <= box_half).all() and (q[:, 2] > -0.01).all() and (q[:, 2] < height).all())
         speed = self.speeds()
-        return ClothHealth(finite, float(speed.max()), float(stretch.max()), inside)
+        return ClothHealth(finite, float(speed.max()), self.edge_stretch(), inside)
 
     def get_state(self) -> dict[str, Any]:
         return {

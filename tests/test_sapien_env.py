@@ -11,7 +11,7 @@ from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
 from envs.appearance import locate_flat_towel
-from envs.goals import fold_to_action, get_goal
+from envs.goals import fold_to_action, get_goal, run_program
 
 from conftest import RES, rigid_pose
 
@@ -27,6 +27,19 @@ def fold_at(env, td, x, y, angle, distance):
     r, c = env.camera.world_to_pixel(x, y)
     td["action"] = fold_action(float(r), float(c), angle, distance)
     return env.step(td)["next"]
+
+
+def layers_at(towel, x, y):
+    """How many of the towel's triangles cover the table point (x, y): its layers there."""
+    q, t = towel.positions()[:, :2], towel.triangles
+    a, b, c = q[t[:, 0]], q[t[:, 1]], q[t[:, 2]]
+    p = np.array([x, y])
+
+    def side(u, v, w):
+        return (v[:, 0] - u[:, 0]) * (w[1] - u[:, 1]) - (v[:, 1] - u[:, 1]) * (w[0] - u[:, 0])
+
+    d = np.stack([side(a, b, p), side(b, c, p), side(c, a, p)])
+    return int((((d >= 0).all(axis=0)) | ((d <= 0).all(axis=0))).sum())
 
 
 def test_check_env_specs(sim):
@@ -81,6 +94,25 @@ def test_a_real_fold_moves_the_mask_the_way_the_fold_says(sim):
     # the folded half lies on top: the towel is two layers thick over the left half
     z = sim.towel.positions()[:, 2]
     assert z.max() > 0.003
+
+
+def test_a_two_layer_flap_follows_the_fingers_without_stretching(sim):
+    """The double triangle's second fold carries a two-layer flap 40 cm by a pinch of one or two particles
+    at its tip. With 3.33 ms substeps and 4 VBD iterations (the defaults before 2026-12-15) the edges
+    there stretched to 1.84x behind the fingers and the flap sprang back short after the release; the
+    default 1.67 ms x 3 keeps them within 1.2x (measured 1.19). A new grasp starts the peak afresh."""
+    result = run_program(sim, "double_triangle")
+    assert result.statuses == [FoldStatus.OK, FoldStatus.OK]
+    peak = sim.towel.carry_stretch
+    assert 1.0 < peak < 1.4
+    assert peak >= sim.towel.edge_stretch()  # at rest now, the peak was while carried
+    for x, y in [(-0.09, 0.0), (-0.12, 0.05), (-0.12, -0.05)]:  # inside the small triangle it makes
+        assert layers_at(sim.towel, x, y) == 4, (x, y)
+    sim.towel.grasp(sim.towel.positions()[0], 0.016)
+    try:
+        assert sim.towel.carry_stretch == 1.0
+    finally:
+        sim.towel.release()
 
 
 def test_colour_mask_agrees_with_sapien_segmentation(sim):
