@@ -201,6 +201,12 @@ class FoldEnv(EnvBase, abc.ABC):
         """Restore a snapshot made by ``_fabric_state``."""
 
     # ------------------------------------------------------------------ state
+    def physical_settings(self) -> dict[str, Any]:
+        """The backend's own physical parameters beyond the common ones (for a simulator: its material,
+        solver and motion settings), JSON-able; collection records them with every session of a
+        dataset. ``{}`` where a backend has none to report."""
+        return {}
+
     def get_state(self) -> dict[str, Any]:
         return {"backend": self.backend_name, "resolution": self.camera.resolution, "fabric": self._fabric_state()}
 

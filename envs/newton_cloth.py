@@ -6,7 +6,8 @@ from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
 an odd particle grid (folds along triangle edges), a 1.67 ms substep with self-contact detected
-before and after the solver's initialisation, 3 VBD iterations (half the substep with one iteration
+once per substep (before the solver's initialisation; detecting after it too cost 7% more for the
+same repeatability), 3 VBD iterations (half the substep with one iteration
 fewer than 3.33 ms x 4: the towel then follows the fingers instead of stretching 1.5-1.8x behind them,
 and the four-layer goals repeat), the VBD colouring without bending
 constraints, Warp graph capture of one frame of substeps (CPU too), and settle detection on the 98th
@@ -27,6 +28,7 @@ import numpy as np
 __all__ = ["ClothConfig", "ClothHealth", "NewtonTowel"]
 
 CM = 100.0  # simulator units per metre
+_DETECTION = {"pre_init": "PRE_INIT", "pre_post_init": "PRE_POST_INIT"}  # Newton's CollisionFrequencyType names
 MAX_GRASPED = 64
 
 
@@ -45,6 +47,9 @@ class ClothConfig:
     particle_radius: float = 0.002
     contact_exclusion_cells: float = 0.5  # self-contact ignored between particles this close (cells) at rest
     contact_filter_rings: int = 1  # self-contact ignored between elements this many mesh rings apart
+    # when self-contact is detected in a substep: "pre_post_init" (before and after the solver's
+    # initialisation) or "pre_init" (once, before it)
+    self_contact_detection: str = "pre_init"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4
     stretch_kd: float = 1.5e-2
@@ -67,6 +72,10 @@ class ClothConfig:
         if self.particles_per_side % 2 == 0:
             raise ValueError(
                 f"particles_per_side must be odd (so that the centre lines are mesh edges), got {self.particles_per_side}"
+            )
+        if self.self_contact_detection not in _DETECTION:
+            raise ValueError(
+                f"self_contact_detection must be one of {sorted(_DETECTION)}, got {self.self_contact_detection!r}"
             )
         if self.substeps_per_frame % 2:
             raise ValueError(f"substeps_per_frame must be even (state buffers swap), got {self.substeps_per_frame}")
@@ -202,7 +211,7 @@ class NewtonTowel:
                 particle_vertex_contact_buffer_size=16,
                 particle_edge_contact_buffer_size=20,
                 particle_enable_tile_solve=False,
-                collision_frequency_type={slot.SOFT_SELF_CONTACT: freq.PRE_POST_INIT},
+                collision_frequency_type={slot.SOFT_SELF_CONTACT: getattr(freq, _DETECTION[cfg.self_contact_detection])},
             )
             self.pipeline = newton.CollisionPipeline(model)
             self.contacts = self.pipeline.contacts()

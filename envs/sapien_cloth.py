@@ -103,6 +103,15 @@ class SapienClothFoldEnv(FoldEnv):
         self.stop_request: Callable[[], bool] | None = None
         self.towel.reset_flat()
 
+    def physical_settings(self) -> dict[str, Any]:
+        return {
+            "cloth": asdict(self.towel.config),
+            "move_time": self.move_time,
+            "lift_ratio": self.lift_ratio,
+            "grasp_radius": self.grasp_radius,
+            "camera_height": self.scene.camera_height,
+        }
+
     # ------------------------------------------------------------------ recording
     def start_recording(self) -> None:
         """Keep a picture of every simulated frame (wrist camera, and overview when built) until stopped."""

@@ -13,7 +13,9 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import functools
+import json
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from tqdm.auto import tqdm
 
 from envs.camera import CameraModel
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
-from foldrl.dataset import FoldDataset
+from foldrl.dataset import FoldDataset, describe_differences
 from foldrl.policies import RandomFoldPolicy
 from foldrl.settings import CollectConfig
 
@@ -48,6 +50,30 @@ def _make_env(cfg: CollectConfig, seed: int):
     from envs import ResetMode
 
     return cfg.env.make(default_reset=ResetMode.SOFT, max_folds=cfg.soft_reset_every, seed=seed)
+
+
+def _physical_settings(env) -> dict:
+    """The env's own physical parameters as stored on disk (a ParallelEnv answers once per worker, alike)."""
+    physics = env.physical_settings()
+    if isinstance(physics, list):
+        physics = physics[0]
+    return json.loads(json.dumps(physics))
+
+
+def _warn_if_physics_changed(dataset: FoldDataset, physics: dict) -> None:
+    """A resumed dataset whose earlier session ran other physics (e.g. the simulator's defaults changed in
+    between) is still appended to -- the settings that name the dataset match -- but the user is told
+    which parameters differ; every session's physics is in ``metadata.json``."""
+    earlier = [s["physics"] for s in dataset.metadata["sessions"] if "physics" in s]
+    if not earlier or earlier[-1] == physics:
+        return
+    diff = describe_differences(earlier[-1], physics)
+    warnings.warn(
+        f"the dataset at {dataset.path} was collected so far with other physical settings than this env's:\n  "
+        + "\n  ".join(diff)
+        + "\nthe new transitions are appended; metadata.json records each session's settings",
+        stacklevel=3,
+    )
 
 
 @contextlib.contextmanager
@@ -90,7 +116,9 @@ def _collect(cfg: CollectConfig) -> CollectResult:
         env, policy, frames_per_batch=per_batch, total_frames=-1, device="cpu",
         trust_policy=True, auto_register_policy_transforms=False,
     )
-    dataset.begin_session(seed=seed, workers=cfg.workers)
+    physics = _physical_settings(env)
+    _warn_if_physics_changed(dataset, physics)
+    dataset.begin_session(seed=seed, workers=cfg.workers, physics=physics)
     bar = tqdm(total=dataset.size, initial=done_before, desc=f"collecting {dataset.path}", unit="fold", disable=not cfg.progress)
     try:
         for batch in collector:

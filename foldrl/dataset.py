@@ -38,7 +38,7 @@ from envs import FoldStatus
 
 UNUSABLE_STATUSES = (FoldStatus.SIM_UNSTABLE, FoldStatus.ROBOT_ERROR, FoldStatus.ABORTED)
 
-__all__ = ["FoldDataset", "DatasetSettingsError", "RECORD_KEYS", "software_versions"]
+__all__ = ["FoldDataset", "DatasetSettingsError", "RECORD_KEYS", "describe_differences", "software_versions"]
 
 FORMAT_VERSION = 1
 RECORD_KEYS = (
@@ -99,12 +99,13 @@ def software_versions() -> dict[str, str]:
     }
 
 
-def _describe_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+def describe_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """One line per key (nested keys dotted) whose value differs between ``old`` (the dataset's) and ``new``."""
     out = []
     for key in sorted(set(old) | set(new)):
         a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
         if isinstance(a, dict) and isinstance(b, dict):
-            out += _describe_differences(a, b, f"{prefix}{key}.")
+            out += describe_differences(a, b, f"{prefix}{key}.")
         elif a != b:
             out.append(f"{prefix}{key}: dataset has {a!r}, asked for {b!r}")
     return out
@@ -134,7 +135,7 @@ class FoldDataset:
             raise ValueError(f"dataset settings need an int 'size' >= 1, got {settings.get('size')!r}")
         if (path / "metadata.json").exists():
             dataset = cls.open(path)
-            diff = _describe_differences(dataset.metadata["settings"], settings)
+            diff = describe_differences(dataset.metadata["settings"], settings)
             if diff:
                 raise DatasetSettingsError(
                     f"refusing to append to the dataset at {path}: it was made with other settings:\n  "

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import cv2
@@ -78,11 +79,30 @@ def test_refuses_other_settings_and_foreign_directories(tmp_path):
     assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
 
 
+def test_a_resume_with_other_physics_is_named_and_each_sessions_physics_kept(tmp_path):
+    """The settings naming a dataset match, but its earlier session recorded other physical settings (as
+    when a simulator's defaults change between sessions): the resume appends, warns naming each
+    changed parameter, and metadata.json keeps both sessions' settings."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        collect(_cfg(tmp_path / "fresh", "--size=3", "--sheet_transitions=0"))
+    assert not [w for w in seen if "physical settings" in str(w.message)]  # nothing earlier to differ from
+    cfg = _cfg(tmp_path / "ds", "--size=6", "--sheet_transitions=0")
+    earlier = {"cloth": {"substep": 1 / 300, "iterations": 4}}
+    FoldDataset.open_or_create(cfg.output_dir(), cfg.dataset_settings()).begin_session(seed=0, workers=1, physics=earlier)
+    with pytest.warns(UserWarning, match=r"(?s)other physical settings.*cloth: dataset has .*'substep'.*asked for '<missing>'"):
+        result = collect(cfg)
+    assert result.complete and result.collected_now == 6
+    sessions = json.loads((tmp_path / "ds" / "metadata.json").read_text())["sessions"]
+    assert [s["physics"] for s in sessions] == [earlier, {}]  # the analytic env has no physics of its own
+
+
 def test_parallel_collection(tmp_path):
     result = collect(_cfg(tmp_path / "ds", "--size=12", "--workers=2", "--sheet_transitions=0"))
     assert result.transitions == 12
     ds = FoldDataset.open(tmp_path / "ds")
     assert len(set(_row_hashes(ds))) == 12
+    assert ds.metadata["sessions"][0]["physics"] == {}  # asked of the workers through the ParallelEnv
 
 
 def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):

@@ -3,12 +3,14 @@ import os
 import re
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
 import imageio.v2 as imageio
 
 from envs import make_env
+from envs.newton_cloth import ClothConfig
 from foldrl.evaluation import OracleProgramPolicy, evaluate_policy, results_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,6 +99,9 @@ def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path
     assert config["eval"]["ablation"] is False and config["eval"]["test_grid"] is False
     meta = json.loads((data / "metadata.json").read_text())
     assert meta["settings"]["env"]["backend"] == "sapien" and meta["settings"]["size"] == 6
+    physics = meta["sessions"][0]["physics"]  # the simulator's own settings are recorded with the data
+    assert physics["cloth"] == json.loads(json.dumps(asdict(ClothConfig())))
+    assert physics["move_time"] == 0.9 and physics["grasp_radius"] == 0.016
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["results"]) == {"scaled", "random", "oracle"} and summary["train_steps"] == 4
     assert "| small_inward |" in (out / "results.md").read_text()

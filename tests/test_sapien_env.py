@@ -12,6 +12,7 @@ from torchrl.envs.utils import check_env_specs
 from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
 from envs.appearance import locate_flat_towel
 from envs.goals import fold_to_action, get_goal, run_program
+from envs.newton_cloth import ClothConfig
 
 from conftest import RES, rigid_pose
 
@@ -100,7 +101,7 @@ def test_a_two_layer_flap_follows_the_fingers_without_stretching(sim):
     """The double triangle's second fold carries a two-layer flap 40 cm by a pinch of one or two particles
     at its tip. With 3.33 ms substeps and 4 VBD iterations (the defaults before 2026-12-15) the edges
     there stretched to 1.84x behind the fingers and the flap sprang back short after the release; the
-    default 1.67 ms x 3 keeps them within 1.2x (measured 1.19). A new grasp starts the peak afresh."""
+    default 1.67 ms x 3 keeps them within 1.2x (measured 1.19-1.20). A new grasp starts the peak afresh."""
     result = run_program(sim, "double_triangle")
     assert result.statuses == [FoldStatus.OK, FoldStatus.OK]
     peak = sim.towel.carry_stretch
@@ -223,3 +224,13 @@ def test_bad_motion_settings_are_refused_by_name(setting):
     (name, value), = setting.items()
     with pytest.raises(ValueError, match=f"{name} must be .*{value!r}"):
         make_env("sapien", resolution=RES, **setting)
+
+
+@pytest.mark.parametrize(
+    "setting",
+    [{"particles_per_side": 12}, {"substeps_per_frame": 7}, {"substep": 0.0}, {"self_contact_detection": "never"}],
+)
+def test_bad_cloth_settings_are_refused_by_name(setting):
+    (name, value), = setting.items()
+    with pytest.raises(ValueError, match=f"{name} must .*{value!r}"):
+        ClothConfig(**setting)
