@@ -34,16 +34,14 @@ PROGRAMS = ("triangle", "double_straight", "double_triangle")
 
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # name: (what changes, ClothConfig overrides, env overrides)
-    "default": ("defaults (11x11 + cell centres, dt 1.67 ms, 3 iterations, self-contact detected once per "
-                "substep, settle on p98 speed)", {}, {}),
-    "sub3.3_it4": ("dt 3.33 ms, 4 iterations, detection twice per substep (the defaults before 2026-12-15)",
-                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4,
-                    "self_contact_detection": "pre_post_init"}, {}),
+    "default": ("defaults (11x11 + cell centres, dt 1.67 ms, 3 iterations, settle on p98 speed)", {}, {}),
+    "sub3.3_it4": ("dt 3.33 ms, 4 iterations (the defaults before 2026-12-15)",
+                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4}, {}),
     "iterations2": ("2 VBD iterations", {"iterations": 2}, {}),
     "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
     "move0.8": ("carry 0.8 s per 13 cm", {}, {"move_time": 0.8}),
-    "detect_twice": ("self-contact detected before and after the solver's initialisation (default: before)",
-                     {"self_contact_detection": "pre_post_init"}, {}),
+    "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
+                    "before and after)", {"self_contact_detection": "pre_init"}, {}),
     "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
     "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
     "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),

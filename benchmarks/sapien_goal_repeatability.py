@@ -42,14 +42,11 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "self_mu1": ("cloth-on-cloth friction 1.0 (default 0.4), table friction kept", {"self_mu": 1.0, "table_mu": 1.0}, {}),
     "self_mu0.8": ("cloth-on-cloth friction 0.8 (default 0.4), table friction kept", {"self_mu": 0.8, "table_mu": 1.25}, {}),
     "bend1": ("bending stiffness 1 (default 5)", {"bend_ke": 1.0}, {}),
-    "sub3.3_it4": ("the defaults before 2026-12-15: 3.33 ms substeps with 4 VBD iterations, self-contact detected "
-                   "twice per substep (default 1.67 ms, 3, once)",
-                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4,
-                    "self_contact_detection": "pre_post_init"}, {}),
+    "sub3.3_it4": ("the defaults before 2026-12-15: 3.33 ms substeps with 4 VBD iterations (default 1.67 ms, 3)",
+                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4}, {}),
     "it2": ("2 VBD iterations (default 3)", {"iterations": 2}, {}),
-    "detect_twice": ("self-contact detected before and after the solver's initialisation (default: once, "
-                     "before)",
-                     {"self_contact_detection": "pre_post_init"}, {}),
+    "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
+                    "before and after)", {"self_contact_detection": "pre_init"}, {}),
     "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }

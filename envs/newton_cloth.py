@@ -6,8 +6,8 @@ from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
 an odd particle grid (folds along triangle edges), a 1.67 ms substep with self-contact detected
-once per substep (before the solver's initialisation; detecting after it too cost 7% more for the
-same repeatability), 3 VBD iterations (half the substep with one iteration
+before and after the solver's initialisation (once, before it, is 7% faster and repeated the
+double triangle a little less often: 35/40 against 36/40 or more), 3 VBD iterations (half the substep with one iteration
 fewer than 3.33 ms x 4: the towel then follows the fingers instead of stretching 1.5-1.8x behind them,
 and the four-layer goals repeat), the VBD colouring without bending
 constraints, Warp graph capture of one frame of substeps (CPU too), and settle detection on the 98th
@@ -49,7 +49,7 @@ class ClothConfig:
     contact_filter_rings: int = 1  # self-contact ignored between elements this many mesh rings apart
     # when self-contact is detected in a substep: "pre_post_init" (before and after the solver's
     # initialisation) or "pre_init" (once, before it)
-    self_contact_detection: str = "pre_init"
+    self_contact_detection: str = "pre_post_init"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4
     stretch_kd: float = 1.5e-2
