@@ -42,6 +42,7 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "move0.8": ("carry 0.8 s per 13 cm", {}, {"move_time": 0.8}),
     "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
                     "before and after)", {"self_contact_detection": "pre_init"}, {}),
+    "detect_once_move0.8": ("both", {"self_contact_detection": "pre_init"}, {"move_time": 0.8}),
     "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
     "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
     "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),
