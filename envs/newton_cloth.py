@@ -5,13 +5,13 @@ and return metres in the table frame: ``x, y`` on the table top centred on the w
 from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
-an odd particle grid (folds along triangle edges), a 1.67 ms substep with self-contact detected
-before and after the solver's initialisation (once, before it, is 7% faster and repeated the
-double triangle a little less often: 35/40 against 36/40 or more), 3 VBD iterations (half the substep with one iteration
-fewer than 3.33 ms x 4: the towel then follows the fingers instead of stretching 1.5-1.8x behind them,
-and the four-layer goals repeat), the VBD colouring without bending
-constraints, Warp graph capture of one frame of substeps (CPU too), and settle detection on the 98th
-percentile of particle speed instead of a fixed settle time.
+an odd particle grid (folds along triangle edges); a 1.67 ms substep with 3 VBD iterations (against
+3.33 ms x 4 the towel follows the fingers instead of stretching 1.5-1.8x behind them, and the
+four-layer goals repeat, at 1.3x the time); self-contact detected before and after the solver's
+initialisation (once, before it, is 7% faster and repeated the double triangle a little less
+often: 35/40 against 36/40 or more); the VBD colouring without bending constraints; Warp graph
+capture of one frame of substeps (CPU too); and settle detection on the 98th percentile of
+particle speed instead of a fixed settle time.
 
 The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
 by a kernel inside the captured frame, so one graph serves every phase of a fold.

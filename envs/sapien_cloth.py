@@ -392,8 +392,16 @@ class SapienClothFoldEnv(FoldEnv):
         return {"towel": self.towel.get_state(), "qpos": self.scene.qpos.copy()}
 
     def _fabric_set_state(self, state: dict[str, Any]) -> None:
-        if state["towel"]["config"] != asdict(self.towel.config):
-            raise ValueError("state was saved with other cloth settings (ClothConfig) than this env's")
+        saved, ours = state["towel"]["config"], asdict(self.towel.config)
+        if saved != ours:
+            diff = ", ".join(
+                f"{k} {saved.get(k, '<missing>')!r} (this env: {ours.get(k, '<missing>')!r})"
+                for k in sorted(set(saved) | set(ours)) if saved.get(k, "<missing>") != ours.get(k, "<missing>")
+            )
+            raise ValueError(
+                f"state was saved with other cloth settings (ClothConfig) than this env's: {diff}; build the env "
+                "with cloth=ClothConfig(**state['towel']['config']) to restore it"
+            )
         self.towel.set_state(state["towel"])
         self.scene.set_qpos(np.asarray(state["qpos"], np.float64))
 

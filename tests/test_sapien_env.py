@@ -3,6 +3,7 @@
 One env (64 px) is shared by the module's tests; each test starts from its own reset.
 """
 
+import copy
 import math
 
 import numpy as np
@@ -207,6 +208,16 @@ def test_state_round_trip_reproduces_the_picture(sim):
     sim.set_state(saved)
     again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
     assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
+    # a state saved under other cloth settings (the defaults before 2026-12-15) is refused, naming them
+    old = copy.deepcopy(saved)
+    old["fabric"]["towel"]["config"]["substep"] = 1 / 300
+    del old["fabric"]["towel"]["config"]["self_contact_detection"]
+    old["fabric"]["towel"]["q"] = old["fabric"]["towel"]["q"] + [0.05, 0.0, 0.0]
+    with pytest.raises(ValueError, match="other cloth settings") as refused:
+        sim.set_state(old)
+    assert "substep 0.00333" in str(refused.value) and "(this env: 0.00166" in str(refused.value)
+    assert "self_contact_detection '<missing>'" in str(refused.value)
+    assert np.abs(sim.towel.positions() - saved["fabric"]["towel"]["q"]).max() < 1e-6  # nothing was restored
 
 
 def test_soft_reset_drops_the_towel_somewhere_new(sim):
