@@ -1,7 +1,7 @@
 """Slow: every paper goal's fold program, executed by the simulated robot, reaches its goal (made by the
 same program from the flat towel) by the success measure in at least 9 of 10 jittered flat starts.
 
-    ./test.sh --slow -k sapien_goals      # ~13 min on the 2-core CPU machine (6 passed, 2026-12-15)
+    ./test.sh --slow -k sapien_goals      # ~12 min on the 2-core CPU machine (6 passed, 2026-12-15)
 """
 
 import pytest
