@@ -393,9 +393,9 @@ class NewtonTowel:
         self.set_positions(q)
         self.time = 0.0
 
-    def edge_stretch(self) -> float:
-        """The longest mesh edge over its rest length, now."""
-        q = self.positions()
+    def edge_stretch(self, q: np.ndarray | None = None) -> float:
+        """The longest mesh edge over its rest length, now (or for positions ``q``, metres)."""
+        q = self.positions() if q is None else q
         return float((np.linalg.norm(q[self.edges[:, 0]] - q[self.edges[:, 1]], axis=1) / self._rest_edge_len).max())
 
     def health(self, box_half: float, height: float = 0.6) -> ClothHealth:
@@ -405,7 +405,7 @@ class NewtonTowel:
             return ClothHealth(False, math.inf, math.inf, False)
         inside = bool((np.abs(q[:, :2]) <= box_half).all() and (q[:, 2] > -0.01).all() and (q[:, 2] < height).all())
         speed = self.speeds()
-        return ClothHealth(finite, float(speed.max()), self.edge_stretch(), inside)
+        return ClothHealth(finite, float(speed.max()), self.edge_stretch(q), inside)
 
     def get_state(self) -> dict[str, Any]:
         return {
