@@ -41,8 +41,14 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
     "move0.8": ("carry 0.8 s per 13 cm", {}, {"move_time": 0.8}),
     "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
-                    "before and after)", {"self_contact_detection": "pre_init"}, {}),
-    "detect_once_move0.8": ("both", {"self_contact_detection": "pre_init"}, {"move_time": 0.8}),
+                    "before and after)", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}, {}),
+    "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
+                         {"self_contact_detection": "pre_init"}, {}),
+    "detect_once_move0.8": ("both", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"},
+                            {"move_time": 0.8}),
+    "free_as_held": ("free cloth (falling, settling) stepped like held cloth: 1.67 ms, 3 iterations (default "
+                     "3.33 ms, 4)", {"free_substeps_per_frame": 20, "free_iterations": 3}, {}),
+    "free_it3": ("free cloth at 3.33 ms with 3 iterations (default 4)", {"free_iterations": 3}, {}),
     "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
     "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
     "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),
@@ -80,8 +86,8 @@ def run_variant(name: str, resolution: int, reference: dict[str, np.ndarray]) ->
     n = len(fold_times)
     split = {k: env.timings.get(k, 0.0) / n for k in ("cloth", "settle", "ik", "robot", "render")}
     env.close()
-    return {"median": statistics.median(fold_times), "max": max(fold_times), "split": split, "iou": ious,
-            "stretch": stretch}
+    return {"median": statistics.median(fold_times), "mean": statistics.fmean(fold_times), "max": max(fold_times),
+            "folds": fold_times, "split": split, "iou": ious, "stretch": stretch}
 
 
 def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> float:
@@ -123,18 +129,19 @@ def main() -> None:
     for name in names:
         r = run_variant(name, args.resolution, reference)
         rows.append((name, r))
-        print(f"  {name}: {r['median']:.2f} s/fold", flush=True)
+        each = ", ".join(f"{t:.2f}" for t in r["folds"])
+        print(f"  {name}: {r['median']:.2f} s/fold median, {r['mean']:.2f} mean (folds in order: {each})", flush=True)
     base = dict(rows).get("default")
     print()
-    print("| variant | change | s/fold (median) | max | vs default | cloth carried | settle | IK | robot | render |"
+    print("| variant | change | s/fold (median) | mean | max | vs default | cloth carried | settle | IK | robot | render |"
           " IoU vs analytic (tri / dbl straight / dbl tri) | peak stretch while carried (same) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, r in rows:
         s = r["split"]
         ratio = f"{r['median'] / base['median']:.2f}x" if base else "-"
         iou = " / ".join(f"{r['iou'][p]:.2f}" for p in PROGRAMS)
         peak = " / ".join(f"{r['stretch'][p]:.2f}" for p in PROGRAMS)
-        print(f"| {name} | {VARIANTS[name][0]} | {r['median']:.2f} | {r['max']:.2f} | {ratio} | {s['cloth']:.2f} |"
+        print(f"| {name} | {VARIANTS[name][0]} | {r['median']:.2f} | {r['mean']:.2f} | {r['max']:.2f} | {ratio} | {s['cloth']:.2f} |"
               f" {s['settle']:.2f} | {s['ik']:.3f} | {s['robot']:.3f} | {s['render']:.3f} | {iou} | {peak} |")
     if args.parallel:
         one = parallel_rate(1, args.resolution)

@@ -46,7 +46,12 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                    {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4}, {}),
     "it2": ("2 VBD iterations (default 3)", {"iterations": 2}, {}),
     "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
-                    "before and after)", {"self_contact_detection": "pre_init"}, {}),
+                    "before and after)", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}, {}),
+    "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
+                         {"self_contact_detection": "pre_init"}, {}),
+    "free_as_held": ("free cloth (falling, settling) stepped like held cloth: 1.67 ms, 3 iterations (default "
+                     "3.33 ms, 4)", {"free_substeps_per_frame": 20, "free_iterations": 3}, {}),
+    "free_it3": ("free cloth at 3.33 ms with 3 iterations (default 4)", {"free_iterations": 3}, {}),
     "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }

@@ -5,13 +5,16 @@ and return metres in the table frame: ``x, y`` on the table top centred on the w
 from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
-an odd particle grid (folds along triangle edges); a 1.67 ms substep with 3 VBD iterations (against
-3.33 ms x 4 the towel follows the fingers instead of stretching 1.5-1.8x behind them, and the
-four-layer goals repeat, at 1.3x the time); self-contact detected before and after the solver's
-initialisation (once, before it, is 7% faster and repeated the double triangle a little less
-often: 35/40 against 36/40 or more); the VBD colouring without bending constraints; Warp graph
-capture of one frame of substeps (CPU too); and settle detection on the 98th percentile of
-particle speed instead of a fixed settle time.
+an odd particle grid (folds along triangle edges); two step schedules of the same 33 ms frame: while
+the fingers hold the towel, 1.67 ms substeps with 3 VBD iterations (against 3.33 ms x 4 the towel
+follows the fingers instead of stretching 1.5-1.8x behind them, and the four-layer goals repeat);
+while nothing is held (the fall after the release, the settle, resets) 3.33 ms with 4, which is
+0.63x the cost of a held frame on a flat towel, since nothing pulls on the cloth then;
+self-contact detected before and after the solver's initialisation (once, before it, is ~10%
+faster and repeated the double triangle a little less often); the VBD colouring without bending
+constraints; Warp graph capture of one frame of each schedule (CPU too: half the cost of launching
+the kernels one by one); and settle detection on the 98th percentile of particle speed instead of a
+fixed settle time.
 
 The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
 by a kernel inside the captured frame, so one graph serves every phase of a fold.
@@ -42,14 +45,20 @@ class ClothConfig:
     substep: float = 1.0 / 600.0
     substeps_per_frame: int = 20  # one frame: 33 ms
     iterations: int = 3
+    # while nothing is grasped (the towel falls or settles, nothing pulls on it) a frame of the same
+    # length is split into fewer substeps with these iterations; the small substeps above are for
+    # cloth hanging from the fingers
+    free_substeps_per_frame: int = 10
+    free_iterations: int = 4
     self_contact_margin: float = 0.0025
     self_contact_gap: float = 0.00125
     particle_radius: float = 0.002
     contact_exclusion_cells: float = 0.5  # self-contact ignored between particles this close (cells) at rest
     contact_filter_rings: int = 1  # self-contact ignored between elements this many mesh rings apart
     # when self-contact is detected in a substep: "pre_post_init" (before and after the solver's
-    # initialisation) or "pre_init" (once, before it)
+    # initialisation) or "pre_init" (once, before it); the first for held frames, the second for free ones
     self_contact_detection: str = "pre_post_init"
+    free_self_contact_detection: str = "pre_post_init"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4
     stretch_kd: float = 1.5e-2
@@ -73,12 +82,17 @@ class ClothConfig:
             raise ValueError(
                 f"particles_per_side must be odd (so that the centre lines are mesh edges), got {self.particles_per_side}"
             )
-        if self.self_contact_detection not in _DETECTION:
-            raise ValueError(
-                f"self_contact_detection must be one of {sorted(_DETECTION)}, got {self.self_contact_detection!r}"
-            )
-        if self.substeps_per_frame % 2:
-            raise ValueError(f"substeps_per_frame must be even (state buffers swap), got {self.substeps_per_frame}")
+        for name in ("self_contact_detection", "free_self_contact_detection"):
+            if getattr(self, name) not in _DETECTION:
+                raise ValueError(f"{name} must be one of {sorted(_DETECTION)}, got {getattr(self, name)!r}")
+        for name in ("substeps_per_frame", "free_substeps_per_frame"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 2 and value % 2 == 0):
+                raise ValueError(f"{name} must be an even int >= 2 (state buffers swap), got {value!r}")
+        for name in ("iterations", "free_iterations"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         for name in ("size", "mass", "substep", "self_contact_margin", "particle_radius"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -168,6 +182,7 @@ class NewtonTowel:
 
         self.config = cfg = config or ClothConfig()
         self._wp = wp
+        self._newton = newton
         wp.init()
         self.device = wp.get_device(cfg.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
         n = cfg.particles_per_side
@@ -212,7 +227,7 @@ class NewtonTowel:
                 particle_edge_contact_buffer_size=20,
                 particle_enable_tile_solve=False,
                 collision_frequency_type={slot.SOFT_SELF_CONTACT: getattr(freq, _DETECTION[cfg.self_contact_detection])},
-            )
+            )  # the iterations and detection of each schedule are set as its frame is captured
             self.pipeline = newton.CollisionPipeline(model)
             self.contacts = self.pipeline.contacts()
             self.state_0 = model.state()
@@ -239,7 +254,7 @@ class NewtonTowel:
         # a quality measure of the carry (few VBD iterations under-resolve the pull of the fingers)
         self.carry_stretch = 1.0
         self.time = 0.0
-        self._graph = None
+        self._graphs: dict[bool, Any] = {}
         self._capture()
 
     # ------------------------------------------------------------------ simulation
@@ -248,39 +263,52 @@ class NewtonTowel:
         e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
         return np.unique(np.sort(e, axis=1), axis=0)
 
-    def _simulate_frame(self) -> None:
+    def _simulate_frame(self, held: bool) -> None:
+        """One frame of substeps: the held schedule drives the grasped particles, the free one does not."""
         wp = self._wp
         cfg = self.config
-        k = cfg.substeps_per_frame
+        k = cfg.substeps_per_frame if held else cfg.free_substeps_per_frame
+        dt = cfg.frame_dt / k
+        self.solver.iterations = cfg.iterations if held else cfg.free_iterations
+        freq = self._newton.solvers.SolverBase.CollisionFrequencyType
+        detection = cfg.self_contact_detection if held else cfg.free_self_contact_detection
+        self.solver.set_collision_frequency(
+            collision_frequency_type={self._newton.solvers.SolverBase.CollisionSlot.SOFT_SELF_CONTACT:
+                                      getattr(freq, _DETECTION[detection])}
+        )
         drive = _kernels()["drive_grasp"]
         for i in range(k):
-            wp.launch(
-                drive,
-                dim=MAX_GRASPED,
-                inputs=[
-                    (i + 1) / k,
-                    1.0 / cfg.substep,
-                    self._grasp_count,
-                    self._grasp_index,
-                    self._grasp_offset,
-                    self._grasp_start,
-                    self._grasp_end,
-                    self.state_0.particle_q,
-                    self.state_0.particle_qd,
-                ],
-            )
+            if held:
+                wp.launch(
+                    drive,
+                    dim=MAX_GRASPED,
+                    inputs=[
+                        (i + 1) / k,
+                        1.0 / dt,
+                        self._grasp_count,
+                        self._grasp_index,
+                        self._grasp_offset,
+                        self._grasp_start,
+                        self._grasp_end,
+                        self.state_0.particle_q,
+                        self.state_0.particle_qd,
+                    ],
+                )
             self.state_0.clear_forces()
             self.pipeline.collide(self.state_0, self.contacts)
-            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, cfg.substep)
+            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, dt)
             self.state_0, self.state_1 = self.state_1, self.state_0
 
     def _capture(self) -> None:
+        """Record one frame of each schedule as a Warp graph (the solver's loops are unrolled at capture)."""
         wp = self._wp
+        self._graphs = {}
         with wp.ScopedDevice(self.device):
             self.solver.rebuild_bvh(self.state_0)
-            with wp.ScopedCapture() as capture:
-                self._simulate_frame()
-            self._graph = capture.graph
+            for held in (True, False):
+                with wp.ScopedCapture() as capture:
+                    self._simulate_frame(held)
+                self._graphs[held] = capture.graph
 
     def frame(self, gripper_to: np.ndarray | None = None, grasp_rotation: np.ndarray | None = None) -> None:
         """Advance one frame (``config.frame_dt`` s); grasped particles move linearly to ``gripper_to`` (m),
@@ -297,7 +325,7 @@ class NewtonTowel:
         self._gripper_at = target
         with wp.ScopedDevice(self.device):
             self.solver.rebuild_bvh(self.state_0)
-            wp.capture_launch(self._graph)
+            wp.capture_launch(self._graphs[bool(self._grasped.size)])
         self.time += self.config.frame_dt
         if self._grasped.size:
             self.carry_stretch = max(self.carry_stretch, self.edge_stretch())

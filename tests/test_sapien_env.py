@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
 from envs.appearance import locate_flat_towel
 from envs.goals import fold_to_action, get_goal, run_program
-from envs.newton_cloth import ClothConfig
+from envs.newton_cloth import ClothConfig, NewtonTowel
 
 from conftest import RES, rigid_pose
 
@@ -158,6 +158,37 @@ def test_unreachable_grasp_is_reported_not_raised(sim):
     np.testing.assert_allclose(sim.towel.positions(), q, atol=1e-6)
 
 
+def test_held_cloth_is_stepped_with_the_held_schedule_and_free_cloth_with_the_free_one():
+    """Frames while the fingers hold the towel run the small substeps (``substeps_per_frame``,
+    ``iterations``); frames with nothing held run ``free_substeps_per_frame`` x ``free_iterations``.
+    Three towels: the defaults, one with other free settings and one with other held settings, all
+    given the same lift of a corner and drop. The CPU solve is deterministic, so the same schedule
+    gives the same positions to the bit."""
+    towels = {
+        "default": NewtonTowel(),
+        "other_free": NewtonTowel(ClothConfig(free_substeps_per_frame=20, free_iterations=3)),
+        "other_held": NewtonTowel(ClothConfig(iterations=4)),
+    }
+    held, dropped = {}, {}
+    for name, towel in towels.items():
+        towel.reset_flat()
+        corner = towel.positions()[0].copy()
+        assert towel.grasp(corner, 0.005) == 1
+        for i in range(1, 7):
+            towel.frame(corner + [0.02 * i, 0.0, 0.015 * i])
+        held[name] = towel.positions()
+        towel.release()
+        for _ in range(4):
+            towel.frame()
+        dropped[name] = towel.positions()
+    assert np.array_equal(held["default"], held["other_free"])
+    assert not np.array_equal(held["default"], held["other_held"])
+    assert not np.array_equal(dropped["default"], dropped["other_free"])
+    assert np.abs(held["default"] - towels["default"].rest).max() > 0.05  # the corner did rise
+    for q in dropped.values():  # every schedule lets the corner fall back towards the table
+        assert q[0, 2] < held["default"][0, 2] - 0.02
+
+
 def test_the_fingers_pinch_the_layers_under_them_not_only_a_raised_particle_beside(sim):
     """Two layers (the towel's right half folded over the left), one particle of the upper layer raised
     1.5 cm beside the pick, as a flap corner that stands up: the fingers close on the surface at the pick
@@ -239,7 +270,14 @@ def test_bad_motion_settings_are_refused_by_name(setting):
 
 @pytest.mark.parametrize(
     "setting",
-    [{"particles_per_side": 12}, {"substeps_per_frame": 7}, {"substep": 0.0}, {"self_contact_detection": "never"}],
+    [
+        {"particles_per_side": 12},
+        {"substeps_per_frame": 7},
+        {"free_substeps_per_frame": 5},
+        {"free_iterations": 0},
+        {"substep": 0.0},
+        {"self_contact_detection": "never"},
+    ],
 )
 def test_bad_cloth_settings_are_refused_by_name(setting):
     (name, value), = setting.items()
