@@ -3,6 +3,7 @@
     python benchmarks/sapien_cloth_speed.py                       # the default settings and the levers
     python benchmarks/sapien_cloth_speed.py --variants=default    # one row
     python benchmarks/sapien_cloth_speed.py --parallel=2          # also folds/hour with 2 envs (ParallelEnv)
+    python benchmarks/sapien_cloth_speed.py --variants= --profile # only the solver's cost split by kernel
 
 Each variant runs the same fold programs (triangle, double straight, double triangle: five folds of
 13-26 cm, single and multi-layer) from flat resets in one process on one CPU thread, and reports the
@@ -11,6 +12,12 @@ the quality: the fabric-mask IoU of each program's end state against the analyti
 exactly), and the peak edge stretch while the towel hangs from the fingers (``NewtonTowel.carry_stretch``:
 cloth barely stretches, so a long edge there is the solver lagging behind the pull). The first
 picture's shader compile and the kernels' compile are outside the timings.
+
+``--profile`` splits the cloth's time by what the solver does (elasticity, self-contact detection,
+self-contact forces, DAT truncation, table contact, integration and grasp): the double triangle's
+two folds are replayed with every Warp kernel launched and timed one by one instead of from the
+captured graph. A launch alone costs more than inside the graph, so the cost of an empty launch is
+subtracted from every launch; the shares are of the remaining kernel time.
 """
 
 from __future__ import annotations
@@ -90,6 +97,82 @@ def run_variant(name: str, resolution: int, reference: dict[str, np.ndarray]) ->
             "folds": fold_times, "split": split, "iou": ious, "stretch": stretch}
 
 
+KERNEL_GROUPS = {  # Warp kernel key (prefix) -> what the solver is doing
+    "solve_elasticity": "elasticity solve",
+    "edge_colliding_edges_detection": "self-contact detection",
+    "vertex_triangle_collision_detection": "self-contact detection",
+    "compute_tri_aabbs": "self-contact detection",
+    "compute_edge_aabbs": "self-contact detection",
+    "compute_bvh_group_roots": "self-contact detection",
+    "accumulate_self_contact_force_and_hessian": "self-contact forces",
+    "apply_planar_truncation": "DAT truncation",
+    "apply_truncation_ts": "DAT truncation",
+    "scatter_particle_body_contact": "table contact",
+    "create_narrow_phase": "table contact",
+    "create_soft_contacts": "table contact",
+    "verify_narrow_phase": "table contact",
+    "compute_shape_aabbs": "table contact",
+    "init_body_particle_contacts": "table contact",
+    "update_duals_body_particle_contacts": "table contact",
+    "_nxn_broadphase": "table contact",
+    "forward_step": "integration and grasp",
+    "update_velocity": "integration and grasp",
+    "_kernels__locals__drive_grasp": "integration and grasp",
+}
+
+
+def kernel_profile(resolution: int, program: str = "double_triangle") -> dict[str, tuple[float, int]]:
+    """Seconds and launches per solver task over ``program``'s folds, every kernel launched alone."""
+    import warp as wp
+
+    env = make_env("sapien", resolution=resolution, seed=0)
+    td = env.reset(reset_request("flat"))
+    towel = env.towel
+    held_of = {id(g): held for held, g in towel._graphs.items()}
+
+    @wp.kernel
+    def _empty(a: wp.array(dtype=float)):
+        a[wp.tid()] = 0.0
+
+    scratch = wp.zeros(1, dtype=float, device=towel.device)
+    wp.launch(_empty, dim=1, inputs=[scratch], device=towel.device)
+    t = time.perf_counter()
+    for _ in range(2000):
+        wp.launch(_empty, dim=1, inputs=[scratch], device=towel.device)
+        wp.synchronize()
+    empty = (time.perf_counter() - t) / 2000
+    spent: dict[str, list] = {}
+    launch, capture_launch = wp.launch, wp.capture_launch
+
+    def timed(kernel, *a, **k):
+        t0 = time.perf_counter()
+        out = launch(kernel, *a, **k)
+        wp.synchronize()
+        key = getattr(kernel, "key", str(kernel))
+        group = next((g for p, g in KERNEL_GROUPS.items() if key.startswith(p)), "other")
+        entry = spent.setdefault(group, [0.0, 0])
+        entry[0] += max(0.0, time.perf_counter() - t0 - empty)
+        entry[1] += 1
+        return out
+
+    def replay(graph):
+        wp.launch = timed
+        try:
+            towel._simulate_frame(held_of[id(graph)])
+        finally:
+            wp.launch = launch
+
+    wp.capture_launch = replay
+    try:
+        for fold in get_goal(program).for_towel(env.towel_size):
+            td["action"] = fold_to_action(env, fold)
+            td = env.step(td)["next"]
+    finally:
+        wp.capture_launch = capture_launch
+        env.close()
+    return {g: (v[0], v[1]) for g, v in spent.items()}
+
+
 def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> float:
     """Folds per hour of ``workers`` envs stepped together by TorchRL's ParallelEnv (random policy)."""
     import functools
@@ -116,6 +199,7 @@ def main() -> None:
                         help=f"comma-separated, from {sorted(VARIANTS)}")
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--parallel", type=int, default=0, help="also measure folds/hour with this many envs")
+    parser.add_argument("--profile", action="store_true", help="also split the solver's time by kernel")
     args = parser.parse_args()
     names = [v for v in args.variants.split(",") if v]
     bad = [v for v in names if v not in VARIANTS]
@@ -124,7 +208,7 @@ def main() -> None:
     torch.set_num_threads(1)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; one thread per env; "
           f"{args.resolution} px; programs {', '.join(PROGRAMS)} (5 folds) from flat resets")
-    reference = _ideal_masks(args.resolution)
+    reference = _ideal_masks(args.resolution) if names else {}
     rows = []
     for name in names:
         r = run_variant(name, args.resolution, reference)
@@ -132,6 +216,26 @@ def main() -> None:
         each = ", ".join(f"{t:.2f}" for t in r["folds"])
         print(f"  {name}: {r['median']:.2f} s/fold median, {r['mean']:.2f} mean (folds in order: {each})", flush=True)
     base = dict(rows).get("default")
+    if rows:
+        print_table(rows, base)
+    if args.profile:
+        spent = kernel_profile(args.resolution)
+        total = sum(t for t, _ in spent.values())
+        print()
+        print(f"solver time by task, double triangle (2 folds), kernels launched one by one: {total:.1f} s of kernels")
+        print()
+        print("| task | share | launches |")
+        print("|---|---|---|")
+        for group, (t, n) in sorted(spent.items(), key=lambda kv: -kv[1][0]):
+            print(f"| {group} | {100 * t / total:.0f}% | {n} |")
+    if args.parallel:
+        one = parallel_rate(1, args.resolution)
+        many = parallel_rate(args.parallel, args.resolution)
+        print()
+        print(f"random folds per hour: 1 env {one:.0f}, {args.parallel} envs (ParallelEnv) {many:.0f} ({many / one:.2f}x)")
+
+
+def print_table(rows: list[tuple[str, dict]], base: dict | None) -> None:
     print()
     print("| variant | change | s/fold (median) | mean | max | vs default | cloth carried | settle | IK | robot | render |"
           " IoU vs analytic (tri / dbl straight / dbl tri) | peak stretch while carried (same) |")
@@ -143,11 +247,6 @@ def main() -> None:
         peak = " / ".join(f"{r['stretch'][p]:.2f}" for p in PROGRAMS)
         print(f"| {name} | {VARIANTS[name][0]} | {r['median']:.2f} | {r['mean']:.2f} | {r['max']:.2f} | {ratio} | {s['cloth']:.2f} |"
               f" {s['settle']:.2f} | {s['ik']:.3f} | {s['robot']:.3f} | {s['render']:.3f} | {iou} | {peak} |")
-    if args.parallel:
-        one = parallel_rate(1, args.resolution)
-        many = parallel_rate(args.parallel, args.resolution)
-        print()
-        print(f"random folds per hour: 1 env {one:.0f}, {args.parallel} envs (ParallelEnv) {many:.0f} ({many / one:.2f}x)")
 
 
 if __name__ == "__main__":
