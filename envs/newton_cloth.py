@@ -23,7 +23,7 @@ by a kernel inside the captured frame, so one graph serves every phase of a fold
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -101,6 +101,24 @@ class ClothConfig:
     @property
     def frame_dt(self) -> float:
         return self.substep * self.substeps_per_frame
+
+    @classmethod
+    def from_saved(cls, saved: dict[str, Any]) -> "ClothConfig":
+        """The config a saved one (``asdict``, e.g. in a state or a dataset's metadata) was run with.
+        Settings added since are filled with what the towel did before they existed: free frames were
+        stepped like held ones, and self-contact was detected before and after the initialisation."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(saved) - known)
+        if unknown:
+            raise ValueError(f"saved cloth settings have keys this ClothConfig does not know: {unknown}")
+        values = dict(saved)
+        values.setdefault("self_contact_detection", "pre_post_init")
+        held = {"free_substeps_per_frame": "substeps_per_frame", "free_iterations": "iterations",
+                "free_self_contact_detection": "self_contact_detection"}
+        for free, same in held.items():
+            if free not in values and same in values:
+                values[free] = values[same]
+        return cls(**values)
 
 
 @dataclass(frozen=True)

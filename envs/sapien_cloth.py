@@ -392,15 +392,12 @@ class SapienClothFoldEnv(FoldEnv):
         return {"towel": self.towel.get_state(), "qpos": self.scene.qpos.copy()}
 
     def _fabric_set_state(self, state: dict[str, Any]) -> None:
-        saved, ours = state["towel"]["config"], asdict(self.towel.config)
+        saved, ours = asdict(ClothConfig.from_saved(state["towel"]["config"])), asdict(self.towel.config)
         if saved != ours:
-            diff = ", ".join(
-                f"{k} {saved.get(k, '<missing>')!r} (this env: {ours.get(k, '<missing>')!r})"
-                for k in sorted(set(saved) | set(ours)) if saved.get(k, "<missing>") != ours.get(k, "<missing>")
-            )
+            diff = ", ".join(f"{k} {saved[k]!r} (this env: {ours[k]!r})" for k in sorted(ours) if saved[k] != ours[k])
             raise ValueError(
                 f"state was saved with other cloth settings (ClothConfig) than this env's: {diff}; build the env "
-                "with cloth=ClothConfig(**state['towel']['config']) to restore it"
+                "with cloth=ClothConfig.from_saved(state['fabric']['towel']['config']) to restore it"
             )
         self.towel.set_state(state["towel"])
         self.scene.set_qpos(np.asarray(state["qpos"], np.float64))

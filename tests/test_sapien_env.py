@@ -5,6 +5,7 @@ One env (64 px) is shared by the module's tests; each test starts from its own r
 
 import copy
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -239,16 +240,35 @@ def test_state_round_trip_reproduces_the_picture(sim):
     sim.set_state(saved)
     again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
     assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
-    # a state saved under other cloth settings (the defaults before 2026-12-15) is refused, naming them
+    # a state saved under other cloth settings is refused, naming them: here one saved before the free
+    # schedule existed (its free frames were stepped like held ones: 20 substeps)
     old = copy.deepcopy(saved)
     old["fabric"]["towel"]["config"]["substep"] = 1 / 300
-    del old["fabric"]["towel"]["config"]["self_contact_detection"]
+    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection"):
+        del old["fabric"]["towel"]["config"][key]
     old["fabric"]["towel"]["q"] = old["fabric"]["towel"]["q"] + [0.05, 0.0, 0.0]
     with pytest.raises(ValueError, match="other cloth settings") as refused:
         sim.set_state(old)
-    assert "substep 0.00333" in str(refused.value) and "(this env: 0.00166" in str(refused.value)
-    assert "self_contact_detection '<missing>'" in str(refused.value)
+    message = str(refused.value)
+    assert "substep 0.00333" in message and "(this env: 0.00166" in message
+    assert "free_substeps_per_frame 20 (this env: 10)" in message and "free_iterations 3 (this env: 4)" in message
+    assert "ClothConfig.from_saved(state['fabric']['towel']['config'])" in message
     assert np.abs(sim.towel.positions() - saved["fabric"]["towel"]["q"]).max() < 1e-6  # nothing was restored
+
+
+def test_a_saved_cloth_config_is_read_back_with_the_physics_it_was_run_with():
+    """``ClothConfig.from_saved`` round-trips a current config, and fills the settings added since an
+    old one was saved with what the towel did then; keys it does not know are refused by name."""
+    current = ClothConfig(iterations=4, free_iterations=2)
+    assert ClothConfig.from_saved(asdict(current)) == current
+    before = {k: v for k, v in asdict(ClothConfig()).items() if not k.startswith("free_")}
+    before.pop("self_contact_detection")
+    before.update(substep=1 / 300, substeps_per_frame=10, iterations=4)
+    old = ClothConfig.from_saved(before)
+    assert (old.free_substeps_per_frame, old.free_iterations) == (10, 4)
+    assert old.self_contact_detection == old.free_self_contact_detection == "pre_post_init"
+    with pytest.raises(ValueError, match="keys this ClothConfig does not know: \\['stiffness'\\]"):
+        ClothConfig.from_saved({**before, "stiffness": 1.0})
 
 
 def test_soft_reset_drops_the_towel_somewhere_new(sim):
