@@ -43,8 +43,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # name: (what changes, ClothConfig overrides, env overrides)
     "default": ("defaults (11x11 + cell centres, dt 1.67 ms, 3 iterations, settle on p98 speed)", {}, {}),
     "sub3.3_it4": ("dt 3.33 ms, 4 iterations (the defaults before 2026-12-15)",
-                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4}, {}),
-    "iterations2": ("2 VBD iterations", {"iterations": 2}, {}),
+                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "free_substeps_per_frame": 10,
+                    "free_iterations": 4}, {}),
+    "iterations2": ("2 VBD iterations", {"iterations": 2, "free_iterations": 2}, {}),
     "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
     "move0.8": ("carry 0.8 s per 13 cm", {}, {"move_time": 0.8}),
     "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
@@ -53,9 +54,16 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                          {"self_contact_detection": "pre_init"}, {}),
     "detect_once_move0.8": ("both", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"},
                             {"move_time": 0.8}),
-    "free_as_held": ("free cloth (falling, settling) stepped like held cloth: 1.67 ms, 3 iterations (default "
-                     "3.33 ms, 4)", {"free_substeps_per_frame": 20, "free_iterations": 3}, {}),
-    "free_it3": ("free cloth at 3.33 ms with 3 iterations (default 4)", {"free_iterations": 3}, {}),
+    "free3.3_it4": ("frames with nothing held (the fall after the release, the settle) at 3.33 ms with 4 "
+                    "iterations (default: like held ones, 1.67 ms x 3)", {"free_substeps_per_frame": 10, "free_iterations": 4}, {}),
+    "free3.3_it3": ("frames with nothing held at 3.33 ms with 3 iterations", {"free_substeps_per_frame": 10,
+                                                                             "free_iterations": 3}, {}),
+    "sub3.3_it4_gap3.75": ("dt 3.33 ms, 4 iterations, self-contact detected 3.75 mm beyond the contact distance "
+                           "(default 1.25 mm: a larger motion budget per detection)",
+                           {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "free_substeps_per_frame": 10,
+                            "free_iterations": 4, "self_contact_gap": 0.00375}, {}),
+    "gap3.75": ("self-contact detected 3.75 mm beyond the contact distance (default 1.25 mm)",
+                {"self_contact_gap": 0.00375}, {}),
     "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
     "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
     "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),

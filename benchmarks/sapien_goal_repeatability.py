@@ -43,15 +43,17 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "self_mu0.8": ("cloth-on-cloth friction 0.8 (default 0.4), table friction kept", {"self_mu": 0.8, "table_mu": 1.25}, {}),
     "bend1": ("bending stiffness 1 (default 5)", {"bend_ke": 1.0}, {}),
     "sub3.3_it4": ("the defaults before 2026-12-15: 3.33 ms substeps with 4 VBD iterations (default 1.67 ms, 3)",
-                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4}, {}),
-    "it2": ("2 VBD iterations (default 3)", {"iterations": 2}, {}),
+                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "free_substeps_per_frame": 10,
+                    "free_iterations": 4}, {}),
+    "it2": ("2 VBD iterations (default 3)", {"iterations": 2, "free_iterations": 2}, {}),
     "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
                     "before and after)", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}, {}),
     "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
                          {"self_contact_detection": "pre_init"}, {}),
-    "free_as_held": ("free cloth (falling, settling) stepped like held cloth: 1.67 ms, 3 iterations (default "
-                     "3.33 ms, 4)", {"free_substeps_per_frame": 20, "free_iterations": 3}, {}),
-    "free_it3": ("free cloth at 3.33 ms with 3 iterations (default 4)", {"free_iterations": 3}, {}),
+    "free3.3_it4": ("frames with nothing held (the fall after the release, the settle) at 3.33 ms with 4 "
+                    "iterations (default: like held ones, 1.67 ms x 3)", {"free_substeps_per_frame": 10, "free_iterations": 4}, {}),
+    "free3.3_it3": ("frames with nothing held at 3.33 ms with 3 iterations", {"free_substeps_per_frame": 10,
+                                                                             "free_iterations": 3}, {}),
     "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }

@@ -5,16 +5,15 @@ and return metres in the table frame: ``x, y`` on the table top centred on the w
 from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
-an odd particle grid (folds along triangle edges); two step schedules of the same 33 ms frame: while
-the fingers hold the towel, 1.67 ms substeps with 3 VBD iterations (against 3.33 ms x 4 the towel
-follows the fingers instead of stretching 1.5-1.8x behind them, and the four-layer goals repeat);
-while nothing is held (the fall after the release, the settle, resets) 3.33 ms with 4, which is
-0.63x the cost of a held frame on a flat towel, since nothing pulls on the cloth then;
-self-contact detected before and after the solver's initialisation (once, before it, is ~10%
-faster and repeated the double triangle a little less often); the VBD colouring without bending
-constraints; Warp graph capture of one frame of each schedule (CPU too: half the cost of launching
-the kernels one by one); and settle detection on the 98th percentile of particle speed instead of a
-fixed settle time.
+an odd particle grid (folds along triangle edges); 1.67 ms substeps with 3 VBD iterations (against
+3.33 ms x 4 the towel follows the fingers instead of stretching 1.5-1.8x behind them, and the
+four-layer goals repeat, at 1.3x the time); self-contact detected before and after the solver's
+initialisation (once, before it, is ~10% faster and repeated the double triangle a little less
+often); frames with nothing held may run a coarser schedule of their own (``free_*``; 3.33 ms x 4
+is ~15% faster per fold, not the default either: it too repeated the four-layer goals a little
+less often); the VBD colouring without bending constraints; Warp graph capture of one frame of
+each schedule (CPU too: half the cost of launching the kernels one by one); and settle detection
+on the 98th percentile of particle speed instead of a fixed settle time.
 
 The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
 by a kernel inside the captured frame, so one graph serves every phase of a fold.
@@ -45,11 +44,11 @@ class ClothConfig:
     substep: float = 1.0 / 600.0
     substeps_per_frame: int = 20  # one frame: 33 ms
     iterations: int = 3
-    # while nothing is grasped (the towel falls or settles, nothing pulls on it) a frame of the same
-    # length is split into fewer substeps with these iterations; the small substeps above are for
-    # cloth hanging from the fingers
-    free_substeps_per_frame: int = 10
-    free_iterations: int = 4
+    # frames with nothing grasped (the fall after a release, the settle, resets) may be stepped with
+    # their own substeps and iterations; by default like held ones. 10 and 4 (3.33 ms x 4) make a fold
+    # ~15% faster, but repeated the four-layer goals a little less often (docs/sapien_backend.md)
+    free_substeps_per_frame: int = 20
+    free_iterations: int = 3
     self_contact_margin: float = 0.0025
     self_contact_gap: float = 0.00125
     particle_radius: float = 0.002
@@ -286,7 +285,7 @@ class NewtonTowel:
         wp = self._wp
         cfg = self.config
         k = cfg.substeps_per_frame if held else cfg.free_substeps_per_frame
-        dt = cfg.frame_dt / k
+        dt = cfg.substep if k == cfg.substeps_per_frame else cfg.frame_dt / k
         self.solver.iterations = cfg.iterations if held else cfg.free_iterations
         freq = self._newton.solvers.SolverBase.CollisionFrequencyType
         detection = cfg.self_contact_detection if held else cfg.free_self_contact_detection

@@ -112,6 +112,15 @@ class SapienClothFoldEnv(FoldEnv):
             "camera_height": self.scene.camera_height,
         }
 
+    def complete_physical_settings(self, recorded: dict[str, Any]) -> dict[str, Any]:
+        out = dict(recorded)
+        if isinstance(out.get("cloth"), dict):
+            try:
+                out["cloth"] = asdict(ClothConfig.from_saved(out["cloth"]))
+            except (TypeError, ValueError):  # not a config this towel knows: compared as recorded
+                pass
+        return out
+
     # ------------------------------------------------------------------ recording
     def start_recording(self) -> None:
         """Keep a picture of every simulated frame (wrist camera, and overview when built) until stopped."""

@@ -52,22 +52,29 @@ def _make_env(cfg: CollectConfig, seed: int):
     return cfg.env.make(default_reset=ResetMode.SOFT, max_folds=cfg.soft_reset_every, seed=seed)
 
 
+def _on_disk(answer) -> dict:
+    """An env's answer as stored on disk (a ParallelEnv answers once per worker, alike)."""
+    if isinstance(answer, list):
+        answer = answer[0]
+    return json.loads(json.dumps(answer))
+
+
 def _physical_settings(env) -> dict:
-    """The env's own physical parameters as stored on disk (a ParallelEnv answers once per worker, alike)."""
-    physics = env.physical_settings()
-    if isinstance(physics, list):
-        physics = physics[0]
-    return json.loads(json.dumps(physics))
+    """The env's own physical parameters as stored on disk."""
+    return _on_disk(env.physical_settings())
 
 
-def _warn_if_physics_changed(dataset: FoldDataset, physics: dict) -> None:
+def _warn_if_physics_changed(dataset: FoldDataset, env, physics: dict) -> None:
     """A resumed dataset whose earlier session ran other physics (e.g. the simulator's defaults changed in
     between) is still appended to -- the settings that name the dataset match -- but the user is told
     which parameters differ; every session's physics is in ``metadata.json``."""
     earlier = [s["physics"] for s in dataset.metadata["sessions"] if "physics" in s]
-    if not earlier or earlier[-1] == physics:
+    if not earlier:
         return
-    diff = describe_differences(earlier[-1], physics)
+    last = _on_disk(env.complete_physical_settings(earlier[-1]))  # settings added since: as they were
+    if last == physics:
+        return
+    diff = describe_differences(last, physics)
     warnings.warn(
         f"the dataset at {dataset.path} was collected so far with other physical settings than this env's:\n  "
         + "\n  ".join(diff)
@@ -117,7 +124,7 @@ def _collect(cfg: CollectConfig) -> CollectResult:
         trust_policy=True, auto_register_policy_transforms=False,
     )
     physics = _physical_settings(env)
-    _warn_if_physics_changed(dataset, physics)
+    _warn_if_physics_changed(dataset, env, physics)
     dataset.begin_session(seed=seed, workers=cfg.workers, physics=physics)
     bar = tqdm(total=dataset.size, initial=done_before, desc=f"collecting {dataset.path}", unit="fold", disable=not cfg.progress)
     try:

@@ -103,6 +103,12 @@ def test_parallel_collection(tmp_path):
     ds = FoldDataset.open(tmp_path / "ds")
     assert len(set(_row_hashes(ds))) == 12
     assert ds.metadata["sessions"][0]["physics"] == {}  # asked of the workers through the ParallelEnv
+    # a resume through the ParallelEnv compares the earlier session's physics too (asked of the workers)
+    cfg = _cfg(tmp_path / "resumed", "--size=4", "--workers=2", "--sheet_transitions=0")
+    FoldDataset.open_or_create(cfg.output_dir(), cfg.dataset_settings()).begin_session(
+        seed=0, workers=1, physics={"move_time": 0.9})
+    with pytest.warns(UserWarning, match=r"(?s)other physical settings.*move_time: dataset has 0.9"):
+        assert collect(cfg).complete
 
 
 def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):

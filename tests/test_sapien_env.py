@@ -167,7 +167,7 @@ def test_held_cloth_is_stepped_with_the_held_schedule_and_free_cloth_with_the_fr
     gives the same positions to the bit."""
     towels = {
         "default": NewtonTowel(),
-        "other_free": NewtonTowel(ClothConfig(free_substeps_per_frame=20, free_iterations=3)),
+        "other_free": NewtonTowel(ClothConfig(free_substeps_per_frame=10, free_iterations=4)),
         "other_held": NewtonTowel(ClothConfig(iterations=4)),
     }
     held, dropped = {}, {}
@@ -240,20 +240,35 @@ def test_state_round_trip_reproduces_the_picture(sim):
     sim.set_state(saved)
     again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
     assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
-    # a state saved under other cloth settings is refused, naming them: here one saved before the free
-    # schedule existed (its free frames were stepped like held ones: 20 substeps)
+    # a state saved under other cloth settings is refused, naming them: here one saved with the defaults
+    # before 2026-12-15 (3.33 ms x 4), before the free schedule or the detection setting existed (its
+    # free frames were stepped like held ones)
     old = copy.deepcopy(saved)
-    old["fabric"]["towel"]["config"]["substep"] = 1 / 300
-    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection"):
+    old["fabric"]["towel"]["config"].update(substep=1 / 300, substeps_per_frame=10, iterations=4)
+    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection"):
         del old["fabric"]["towel"]["config"][key]
     old["fabric"]["towel"]["q"] = old["fabric"]["towel"]["q"] + [0.05, 0.0, 0.0]
     with pytest.raises(ValueError, match="other cloth settings") as refused:
         sim.set_state(old)
     message = str(refused.value)
     assert "substep 0.00333" in message and "(this env: 0.00166" in message
-    assert "free_substeps_per_frame 20 (this env: 10)" in message and "free_iterations 3 (this env: 4)" in message
+    assert "free_substeps_per_frame 10 (this env: 20)" in message and "free_iterations 4 (this env: 3)" in message
     assert "ClothConfig.from_saved(state['fabric']['towel']['config'])" in message
     assert np.abs(sim.towel.positions() - saved["fabric"]["towel"]["q"]).max() < 1e-6  # nothing was restored
+
+
+def test_physics_recorded_before_a_setting_existed_compares_equal_when_nothing_changed(sim):
+    """A dataset session recorded before the free schedule existed ran the physics of today's defaults
+    (free frames stepped like held ones): completed, it equals today's record; a real change does not."""
+    today = sim.physical_settings()
+    before = copy.deepcopy(today)
+    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection"):
+        del before["cloth"][key]
+    assert before != today and sim.complete_physical_settings(before) == today
+    before["cloth"]["iterations"] = 4
+    completed = sim.complete_physical_settings(before)
+    assert completed != today and completed["cloth"]["free_iterations"] == 4  # as it was then
+    assert before["cloth"].get("free_iterations") is None  # the record itself is left as it was
 
 
 def test_a_saved_cloth_config_is_read_back_with_the_physics_it_was_run_with():
