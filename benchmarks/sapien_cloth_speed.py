@@ -36,38 +36,10 @@ import torch  # noqa: E402
 from envs import make_env, reset_request  # noqa: E402
 from envs.goals import fold_to_action, get_goal  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
+from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 
 PROGRAMS = ("triangle", "double_straight", "double_triangle")
-
-VARIANTS: dict[str, tuple[str, dict, dict]] = {
-    # name: (what changes, ClothConfig overrides, env overrides)
-    "default": ("defaults (11x11 + cell centres, dt 1.67 ms, 3 iterations, settle on p98 speed)", {}, {}),
-    "sub3.3_it4": ("dt 3.33 ms, 4 iterations (the defaults before 2026-12-15)",
-                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "free_substeps_per_frame": 10,
-                    "free_iterations": 4}, {}),
-    "iterations2": ("2 VBD iterations", {"iterations": 2, "free_iterations": 2}, {}),
-    "move0.7": ("carry 0.7 s per 13 cm", {}, {"move_time": 0.7}),
-    "move0.8": ("carry 0.8 s per 13 cm", {}, {"move_time": 0.8}),
-    "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
-                    "before and after)", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}, {}),
-    "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
-                         {"self_contact_detection": "pre_init"}, {}),
-    "detect_once_move0.8": ("both", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"},
-                            {"move_time": 0.8}),
-    "free3.3_it4": ("frames with nothing held (the fall after the release, the settle) at 3.33 ms with 4 "
-                    "iterations (default: like held ones, 1.67 ms x 3)", {"free_substeps_per_frame": 10, "free_iterations": 4}, {}),
-    "free3.3_it3": ("frames with nothing held at 3.33 ms with 3 iterations", {"free_substeps_per_frame": 10,
-                                                                             "free_iterations": 3}, {}),
-    "sub3.3_it4_gap3.75": ("dt 3.33 ms, 4 iterations, self-contact detected 3.75 mm beyond the contact distance "
-                           "(default 1.25 mm: a larger motion budget per detection)",
-                           {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "free_substeps_per_frame": 10,
-                            "free_iterations": 4, "self_contact_gap": 0.00375}, {}),
-    "gap3.75": ("self-contact detected 3.75 mm beyond the contact distance (default 1.25 mm)",
-                {"self_contact_gap": 0.00375}, {}),
-    "fixed_settle": ("fixed 1 s settle", {"settle_min": 1.0, "settle_max": 1.0}, {}),
-    "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
-    "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),
-}
+LEVERS = ("default", "free3.3_it4", "detect_once", "sub3.3_it4", "move0.7", "fixed_settle", "grid15")
 
 
 def _ideal_masks(resolution: int) -> dict[str, np.ndarray]:
@@ -203,7 +175,7 @@ def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> f
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variants", default=",".join(k for k in VARIANTS if k != "grid19"),
+    parser.add_argument("--variants", default=",".join(LEVERS),
                         help=f"comma-separated, from {sorted(VARIANTS)}")
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--parallel", type=int, default=0, help="also measure folds/hour with this many envs")

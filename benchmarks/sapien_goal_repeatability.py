@@ -28,36 +28,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
 from envs.goals import GOALS, PAPER_GOALS, GoalProgramFailed, make_goal, run_program  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
+from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
-
-VARIANTS: dict[str, tuple[str, dict, dict]] = {
-    # name: (what changes, ClothConfig overrides, env overrides)
-    "default": ("defaults", {}, {}),
-    "move1.3": ("slower carries: 1.3 s per 13 cm (default 0.9)", {}, {"move_time": 1.3}),
-    "move0.7": ("faster carries: 0.7 s per 13 cm (default 0.9)", {}, {"move_time": 0.7}),
-    "lift0.5": ("carry height 0.5 x distance, a half circle about the crease (default 0.4)", {}, {"lift_ratio": 0.5}),
-    "grasp2.2": ("grasp radius 2.2 cm (default 1.6)", {}, {"grasp_radius": 0.022}),
-    "settle1": ("settle for up to 1 s (default 0.3 s)", {"settle_max": 1.0}, {}),
-    "table_mu6": ("table friction parameter 6 (default 2.5)", {"table_mu": 6.0}, {}),
-    "self_mu1": ("cloth-on-cloth friction 1.0 (default 0.4), table friction kept", {"self_mu": 1.0, "table_mu": 1.0}, {}),
-    "self_mu0.8": ("cloth-on-cloth friction 0.8 (default 0.4), table friction kept", {"self_mu": 0.8, "table_mu": 1.25}, {}),
-    "bend1": ("bending stiffness 1 (default 5)", {"bend_ke": 1.0}, {}),
-    "sub3.3_it4": ("the defaults before 2026-12-15: 3.33 ms substeps with 4 VBD iterations (default 1.67 ms, 3)",
-                   {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "free_substeps_per_frame": 10,
-                    "free_iterations": 4}, {}),
-    "it2": ("2 VBD iterations (default 3)", {"iterations": 2, "free_iterations": 2}, {}),
-    "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
-                    "before and after)", {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}, {}),
-    "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
-                         {"self_contact_detection": "pre_init"}, {}),
-    "free3.3_it4": ("frames with nothing held (the fall after the release, the settle) at 3.33 ms with 4 "
-                    "iterations (default: like held ones, 1.67 ms x 3)", {"free_substeps_per_frame": 10, "free_iterations": 4}, {}),
-    "free3.3_it3": ("frames with nothing held at 3.33 ms with 3 iterations", {"free_substeps_per_frame": 10,
-                                                                             "free_iterations": 3}, {}),
-    "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
-    "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
-}
-
 
 def run(
     variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float]
