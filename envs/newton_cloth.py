@@ -16,7 +16,8 @@ each schedule (CPU too: half the cost of launching the kernels one by one); and 
 on the 98th percentile of particle speed instead of a fixed settle time.
 
 The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
-by a kernel inside the captured frame, so one graph serves every phase of a fold.
+by a kernel inside the captured frame, so one graph serves every held phase of a fold (a free frame
+replays the same graph unless the free schedule differs).
 """
 
 from __future__ import annotations
@@ -322,10 +323,15 @@ class NewtonTowel:
         self._graphs = {}
         with wp.ScopedDevice(self.device):
             self.solver.rebuild_bvh(self.state_0)
-            for held in (True, False):
+            cfg = self.config
+            same = (cfg.free_substeps_per_frame, cfg.free_iterations, cfg.free_self_contact_detection) == (
+                cfg.substeps_per_frame, cfg.iterations, cfg.self_contact_detection)
+            for held in (True,) if same else (True, False):
                 with wp.ScopedCapture() as capture:
                     self._simulate_frame(held)
                 self._graphs[held] = capture.graph
+            if same:  # the grasp drive moves nothing with nothing grasped
+                self._graphs[False] = self._graphs[True]
 
     def frame(self, gripper_to: np.ndarray | None = None, grasp_rotation: np.ndarray | None = None) -> None:
         """Advance one frame (``config.frame_dt`` s); grasped particles move linearly to ``gripper_to`` (m),
