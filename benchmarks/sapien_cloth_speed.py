@@ -108,7 +108,6 @@ def kernel_profile(resolution: int, program: str = "double_triangle") -> dict[st
     env = make_env("sapien", resolution=resolution, seed=0)
     td = env.reset(reset_request("flat"))
     towel = env.towel
-    held_of = {id(g): held for held, g in towel._graphs.items()}
 
     @wp.kernel
     def _empty(a: wp.array(dtype=float)):
@@ -135,10 +134,10 @@ def kernel_profile(resolution: int, program: str = "double_triangle") -> dict[st
         entry[1] += 1
         return out
 
-    def replay(graph):
+    def replay(graph):  # the frame the graph holds, its kernels launched one by one
         wp.launch = timed
         try:
-            towel._simulate_frame(held_of[id(graph)])
+            towel._simulate_frame(bool(towel.grasped.size))
         finally:
             wp.launch = launch
 
