@@ -28,8 +28,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
 from envs.goals import GOALS, PAPER_GOALS, GoalProgramFailed, make_goal, run_program  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
-from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
+from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 
 def run(
     variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float]

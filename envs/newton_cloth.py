@@ -32,6 +32,8 @@ __all__ = ["ClothConfig", "ClothHealth", "NewtonTowel"]
 
 CM = 100.0  # simulator units per metre
 _DETECTION = {"pre_init": "PRE_INIT", "pre_post_init": "PRE_POST_INIT"}  # Newton's CollisionFrequencyType names
+# the settings of a frame's step schedule; each has a ``free_`` twin for frames with nothing grasped
+_SCHEDULE = ("substeps_per_frame", "iterations", "self_contact_detection")
 MAX_GRASPED = 64
 
 
@@ -102,6 +104,10 @@ class ClothConfig:
     def frame_dt(self) -> float:
         return self.substep * self.substeps_per_frame
 
+    def schedule(self, held: bool) -> tuple[int, int, str]:
+        """Substeps per frame, VBD iterations and self-contact detection of a held (or free) frame."""
+        return tuple(getattr(self, name if held else f"free_{name}") for name in _SCHEDULE)
+
     @classmethod
     def from_saved(cls, saved: dict[str, Any]) -> "ClothConfig":
         """The config a saved one (``asdict``, e.g. in a state or a dataset's metadata) was run with.
@@ -113,11 +119,9 @@ class ClothConfig:
             raise ValueError(f"saved cloth settings have keys this ClothConfig does not know: {unknown}")
         values = dict(saved)
         values.setdefault("self_contact_detection", "pre_post_init")
-        held = {"free_substeps_per_frame": "substeps_per_frame", "free_iterations": "iterations",
-                "free_self_contact_detection": "self_contact_detection"}
-        for free, same in held.items():
-            if free not in values and same in values:
-                values[free] = values[same]
+        for name in _SCHEDULE:
+            if f"free_{name}" not in values and name in values:
+                values[f"free_{name}"] = values[name]
         return cls(**values)
 
 
@@ -285,11 +289,9 @@ class NewtonTowel:
         """One frame of substeps: the held schedule drives the grasped particles, the free one does not."""
         wp = self._wp
         cfg = self.config
-        k = cfg.substeps_per_frame if held else cfg.free_substeps_per_frame
-        dt = cfg.substep if k == cfg.substeps_per_frame else cfg.frame_dt / k
-        self.solver.iterations = cfg.iterations if held else cfg.free_iterations
+        k, self.solver.iterations, detection = cfg.schedule(held)
+        dt = cfg.substep if k == cfg.substeps_per_frame else cfg.frame_dt / k  # the configured substep exactly
         freq = self._newton.solvers.SolverBase.CollisionFrequencyType
-        detection = cfg.self_contact_detection if held else cfg.free_self_contact_detection
         self.solver.set_collision_frequency(
             collision_frequency_type={self._newton.solvers.SolverBase.CollisionSlot.SOFT_SELF_CONTACT:
                                       getattr(freq, _DETECTION[detection])}
@@ -323,9 +325,7 @@ class NewtonTowel:
         self._graphs = {}
         with wp.ScopedDevice(self.device):
             self.solver.rebuild_bvh(self.state_0)
-            cfg = self.config
-            same = (cfg.free_substeps_per_frame, cfg.free_iterations, cfg.free_self_contact_detection) == (
-                cfg.substeps_per_frame, cfg.iterations, cfg.self_contact_detection)
+            same = self.config.schedule(True) == self.config.schedule(False)
             for held in (True,) if same else (True, False):
                 with wp.ScopedCapture() as capture:
                     self._simulate_frame(held)

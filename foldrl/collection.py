@@ -59,11 +59,6 @@ def _on_disk(answer) -> dict:
     return json.loads(json.dumps(answer))
 
 
-def _physical_settings(env) -> dict:
-    """The env's own physical parameters as stored on disk."""
-    return _on_disk(env.physical_settings())
-
-
 def _warn_if_physics_changed(dataset: FoldDataset, env, physics: dict) -> None:
     """A resumed dataset whose earlier session ran other physics (e.g. the simulator's defaults changed in
     between) is still appended to -- the settings that name the dataset match -- but the user is told
@@ -123,7 +118,7 @@ def _collect(cfg: CollectConfig) -> CollectResult:
         env, policy, frames_per_batch=per_batch, total_frames=-1, device="cpu",
         trust_policy=True, auto_register_policy_transforms=False,
     )
-    physics = _physical_settings(env)
+    physics = _on_disk(env.physical_settings())
     _warn_if_physics_changed(dataset, env, physics)
     dataset.begin_session(seed=seed, workers=cfg.workers, physics=physics)
     bar = tqdm(total=dataset.size, initial=done_before, desc=f"collecting {dataset.path}", unit="fold", disable=not cfg.progress)
