@@ -32,6 +32,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                 {"self_contact_gap": 0.00375}, {}),
     "sub3.3_it4_gap3.75": ("3.33 ms x 4 with self-contact detected 3.75 mm beyond the contact distance (a "
                            "larger motion budget per detection)", {**_OLD_STEPS, "self_contact_gap": 0.00375}, {}),
+    "grid9": ("9x9 + cell centres (145 particles, default 11x11: 221)", {"particles_per_side": 9}, {}),
+    "grid9_grasp2.2": ("9x9 + cell centres, grasp radius 2.2 cm", {"particles_per_side": 9}, {"grasp_radius": 0.022}),
     "grid15": ("15x15 + cell centres", {"particles_per_side": 15}, {}),
     "grid19": ("19x19 + cell centres", {"particles_per_side": 19}, {}),
     # settle
