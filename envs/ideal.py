@@ -14,7 +14,8 @@ The model:
   the stack). Lengths are preserved: the sheet never stretches.
 * If the whole sheet lies on the pick side (a pick near the far edge, pulled away from the towel),
   the crease would lie beyond the sheet: the gripper drags the towel by ``distance`` instead.
-* A pick that misses the fabric, or a zero-length fold, is a valid no-op (``FoldStatus.NO_OP``).
+* A pick that misses the fabric (no material within half a pixel of it), or a zero-length fold, is a
+  valid no-op (``FoldStatus.NO_OP``).
 * Soft reset is an idealised stand-in for "grasp the centre, lift, drop": the towel lands at a
   random rotation, partly folded onto itself (1-3 random folds toward its middle), centred in the
   workspace up to a 1 cm random offset.
@@ -119,13 +120,21 @@ class IdealFoldEnv(FoldEnv):
             raise ValueError(f"unexpected reset mode {mode!r}")
 
     def _fabric_fold(self, pick_xy, angle: float, distance: float) -> FoldStatus:
-        layers = self._raster()["layers"]
+        if not self._on_sheet(pick_xy):
+            return FoldStatus.NO_OP
+        return FoldStatus.OK if self._reflect(pick_xy, angle, distance) else FoldStatus.NO_OP
+
+    def _on_sheet(self, pick_xy) -> bool:
+        """Whether the pick grasps the sheet: its pixel shows fabric, or (a pick on the sheet's own edge,
+        e.g. the tip of a folded corner, whose pixel may round off the sheet) material lies within half
+        a pixel of it."""
         row, col = self.camera.world_to_pixel(*pick_xy)
         r, c = int(round(float(row))), int(round(float(col)))
         res = self.camera.resolution
-        if not (0 <= r < res and 0 <= c < res) or layers[r, c] == 0:
-            return FoldStatus.NO_OP
-        return FoldStatus.OK if self._reflect(pick_xy, angle, distance) else FoldStatus.NO_OP
+        if 0 <= r < res and 0 <= c < res and self._raster()["layers"][r, c] > 0:
+            return True
+        gap = np.min(np.sum((self._xy - np.asarray(pick_xy, np.float64)) ** 2, axis=1))
+        return bool(gap <= (0.5 * self.camera.pixel_size) ** 2)
 
     def _fabric_state(self) -> dict[str, Any]:
         return {"xy": self._xy.copy(), "z": self._z.copy()}

@@ -76,6 +76,31 @@ def test_stacking_order_is_kept(env):
     assert torch.equal(out["pixels"], before)
 
 
+def test_a_pick_on_the_edge_of_a_folded_corner_grasps_it_at_the_paper_resolution():
+    # the double triangle's second pick lies on the first fold's crease (the triangle's edge); where
+    # that point's pixel rounds off the sheet it was a NO_OP (the analytic calibration at 200 px once
+    # counted 3 of 20 double triangles failed so)
+    e = make_env("ideal", resolution=200, seed=0)
+    td = reset(e, ResetMode.FLAT)
+    td = step(e, td, 0.14, -0.14, 0.75 * math.pi, 0.396)  # bottom-right corner over the diagonal y = x
+    layers = e.layer_count()
+    on_edge = []
+    for t in np.linspace(0.10, 0.14, 401):  # points of the crease whose pixel shows no fabric
+        r, c = e.camera.world_to_pixel(t, t)
+        if layers[int(round(float(r))), int(round(float(c)))] == 0:
+            on_edge.append(float(t))
+    assert on_edge, "no crease point rounds off the sheet at 200 px: the case this test is about"
+    before = td["pixels"].clone()
+    out = step(e, td, on_edge[0], on_edge[0], 1.25 * math.pi, 0.1)
+    assert int(out["fold_status"]) == FoldStatus.OK
+    assert not torch.equal(out["pixels"], before)
+    assert e.layer_count().max() == 4
+    # a pick 1.4 pixels off that edge still misses the sheet
+    t, p = on_edge[0], e.camera.pixel_size
+    out = step(e, out, t + p, t - p, 1.25 * math.pi, 0.1)
+    assert int(out["fold_status"]) == FoldStatus.NO_OP
+
+
 def test_zero_distance_is_noop(env):
     td = reset(env, ResetMode.FLAT)
     out = step(env, td, 0.0, 0.0, 0.0, 0.0)
