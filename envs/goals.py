@@ -243,9 +243,10 @@ def run_program(
                 "(and make_goal) runs it in workspace coordinates instead"
             )
     for fold in folds:
-        td["action"] = fold_to_action(env, fold)
+        action = fold_to_action(env, fold)
+        td["action"] = action
         td = env.step(td)["next"]
-        result.actions.append(fold_to_action(env, fold))
+        result.actions.append(action)
         result.statuses.append(FoldStatus(int(td["fold_status"])))
         result.frames.append(td["pixels"].numpy())
     result.pixels = td["pixels"].numpy()
