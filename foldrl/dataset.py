@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, is_tensor_collection
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
 
@@ -74,7 +74,26 @@ def _atomic_write_json(path: Path, payload: Any) -> None:
 
 
 class _AtomicCheckpointer(TensorStorageCheckpointer):
-    """TorchRL's storage checkpointer, with the length file written atomically."""
+    """TorchRL's storage checkpointer, with the length file written atomically, and written alone once
+    the storage's memory maps live in the dataset: appended transitions are already in those files,
+    so a commit is the new length. TorchRL's dump rewrites every ``meta.json`` of the memory-mapped
+    tensordict in place each time; a collection killed during that rewrite left an empty
+    ``meta.json`` and a dataset that could not be opened."""
+
+    def dumps(self, storage, path):
+        path = Path(path)
+        data = storage._storage if storage.initialized else None
+        in_place = (
+            is_tensor_collection(data)
+            and not self._save_hooks
+            and data.is_memmap()
+            and data.saved_path
+            and Path(data.saved_path).absolute() == path.absolute()
+            and (path / "meta.json").exists()
+        )
+        if not in_place:
+            return super().dumps(storage, path)
+        self._write_metadata(path, {}, is_pytree=False, length=storage._len)
 
     @staticmethod
     def _write_metadata(path, metadata, *, is_pytree, length):

@@ -152,6 +152,29 @@ def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):
     assert sum(ds.metadata["counters"].values()) == size
 
 
+def test_a_commit_after_the_first_writes_only_the_length_file(tmp_path):
+    # TorchRL's checkpointer rewrote every meta.json of the memory-mapped storage in place on each commit:
+    # a collection killed during that rewrite left an empty meta.json and a dataset that would not open
+    source = collect(_cfg(tmp_path / "source", "--size=20"))
+    src = FoldDataset.open(source.path)
+    ds = FoldDataset.open_or_create(tmp_path / "ds", src.metadata["settings"])
+    ds.append(src.storage[0:5])
+    metas = sorted((tmp_path / "ds" / "storage").rglob("meta.json"))
+    assert len(metas) >= 2  # the root's and the "next" sub-tensordict's
+
+    def stamp():
+        return [(m.read_bytes(), m.stat().st_mtime_ns, m.stat().st_ino) for m in metas]
+
+    before = stamp()
+    for start in (5, 10):
+        ds.append(src.storage[start : start + 5])
+    assert stamp() == before
+    assert json.loads((tmp_path / "ds" / "storage" / "storage_metadata.json").read_text())["len"] == 15
+    del ds
+    reopened = FoldDataset.open(tmp_path / "ds")
+    assert len(reopened) == 15 and _row_hashes(reopened) == _row_hashes(src)[:15]
+
+
 def test_flagged_transitions_are_kept_but_never_sampled(tmp_path):
     """A simulator failure's transition stays on disk (counted) but the learner never draws it."""
     from envs import FoldStatus
