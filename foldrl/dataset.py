@@ -187,7 +187,15 @@ class FoldDataset:
             raise ValueError(f"{path} has dataset format {metadata.get('format_version')!r}, this code reads {FORMAT_VERSION}")
         storage = cls._make_storage(path, metadata["settings"]["size"])
         if (path / "storage" / "storage_metadata.json").exists():
-            storage.loads(path / "storage")
+            try:
+                storage.loads(path / "storage")
+            except json.JSONDecodeError as err:
+                broken = [str(m) for m in sorted((path / "storage").rglob("*.json")) if not m.read_text().strip()]
+                raise ValueError(
+                    f"the dataset at {path} cannot be opened: its storage's index files {broken or '(unknown)'} are "
+                    "empty or cut short (a collection killed while an older foldrl rewrote them); the transitions' "
+                    "data files (*.memmap) are untouched"
+                ) from err
         return cls(path, metadata, storage)
 
     @staticmethod

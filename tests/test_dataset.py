@@ -173,6 +173,11 @@ def test_a_commit_after_the_first_writes_only_the_length_file(tmp_path):
     del ds
     reopened = FoldDataset.open(tmp_path / "ds")
     assert len(reopened) == 15 and _row_hashes(reopened) == _row_hashes(src)[:15]
+    del reopened
+    # a dataset an older version left with an empty index file is refused naming that file
+    metas[-1].write_text("")
+    with pytest.raises(ValueError, match=r"cannot be opened.*next/meta\.json.*untouched"):
+        FoldDataset.open(tmp_path / "ds")
 
 
 def test_flagged_transitions_are_kept_but_never_sampled(tmp_path):
