@@ -1,6 +1,6 @@
 # The method comparison on the physical backend (SAPIEN Panda + Newton towel), sized for a 2-core
 # CPU: the 300-fold random dataset at 64 px (data/random_sapien_64px: recipes/collect.py
-# --env.backend=sapien --env.resolution=64, ~46 min), 1000 training steps per learned method, and
+# --env.backend=sapien --env.resolution=64 --out=data/random_sapien_64px, ~41 min), 1000 training steps per learned method, and
 # 3 trials of up to 4 folds per paper goal (the paper: 200 px, ~20k steps, 10 trials).
 #   python recipes/sweep.py --sweep=sweeps/methods_sapien.yaml --parallel=2
 #   python recipes/report_sweep.py --results=runs/sweeps/methods_sapien/results.jsonl --paper=true
