@@ -28,6 +28,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                          {"self_contact_detection": "pre_init"}, {}),
     "fast": ("both faster schedules: self-contact detected once per substep, frames with nothing held at "
              "3.33 ms x 4", {**_DETECT_ONCE, **_FREE_COARSE}, {}),
+    "trunc_iter": ("DAT truncation once per VBD iteration, after the last colour's sweep (default: after every "
+                   "colour's)", {"self_contact_truncation": "per_iteration"}, {}),
     "gap3.75": ("self-contact detected 3.75 mm beyond the contact distance (default 1.25 mm)",
                 {"self_contact_gap": 0.00375}, {}),
     "sub3.3_it4_gap3.75": ("3.33 ms x 4 with self-contact detected 3.75 mm beyond the contact distance (a "

@@ -11,7 +11,11 @@ four-layer goals repeat, at 1.3x the time); self-contact detected before and aft
 initialisation (once, before it, is ~10% faster and repeated the double triangle a little less
 often); frames with nothing held may run a coarser schedule of their own (``free_*``; 3.33 ms x 4
 is ~15% faster per fold, not the default either: it too repeated the four-layer goals a little
-less often); the VBD colouring without bending constraints; Warp graph capture of one frame of
+less often); VBD's DAT truncation (which keeps the layers from passing through each other) may run
+once per VBD iteration instead of after each of its 3 colours (``self_contact_truncation=
+"per_iteration"``: ~20% faster per fold, and repeated the double triangle as often in the benchmark,
+but 8/10 in the seed-0 calibration, so not the default either); the VBD colouring without bending
+constraints; Warp graph capture of one frame of
 each schedule (CPU too: half the cost of launching the kernels one by one); and settle detection
 on the 98th percentile of particle speed instead of a fixed settle time.
 
@@ -32,6 +36,7 @@ __all__ = ["ClothConfig", "ClothHealth", "NewtonTowel"]
 
 CM = 100.0  # simulator units per metre
 _DETECTION = {"pre_init": "PRE_INIT", "pre_post_init": "PRE_POST_INIT"}  # Newton's CollisionFrequencyType names
+_TRUNCATION = ("per_colour", "per_iteration")
 # the settings of a frame's step schedule; each has a ``free_`` twin for frames with nothing grasped
 _SCHEDULE = ("substeps_per_frame", "iterations", "self_contact_detection")
 MAX_GRASPED = 64
@@ -61,6 +66,12 @@ class ClothConfig:
     # initialisation) or "pre_init" (once, before it); the first for held frames, the second for free ones
     self_contact_detection: str = "pre_post_init"
     free_self_contact_detection: str = "pre_post_init"
+    # when VBD's DAT truncation cuts the particles' moves back so that no layer passes through another:
+    # "per_colour" (Newton's own: after every colour's sweep) or "per_iteration" (once, after the last
+    # colour's sweep; the earlier colours' moves are applied uncut and cut with it). The second is ~20%
+    # faster per fold; it repeated the double triangle as often in the benchmark, but 8/10 in the
+    # seed-0 calibration (docs/sapien_backend.md), so it is not the default
+    self_contact_truncation: str = "per_colour"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4
     stretch_kd: float = 1.5e-2
@@ -87,6 +98,10 @@ class ClothConfig:
         for name in ("self_contact_detection", "free_self_contact_detection"):
             if getattr(self, name) not in _DETECTION:
                 raise ValueError(f"{name} must be one of {sorted(_DETECTION)}, got {getattr(self, name)!r}")
+        if self.self_contact_truncation not in _TRUNCATION:
+            raise ValueError(
+                f"self_contact_truncation must be one of {list(_TRUNCATION)}, got {self.self_contact_truncation!r}"
+            )
         for name in ("substeps_per_frame", "free_substeps_per_frame"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 2 and value % 2 == 0):
@@ -112,13 +127,15 @@ class ClothConfig:
     def from_saved(cls, saved: dict[str, Any]) -> "ClothConfig":
         """The config a saved one (``asdict``, e.g. in a state or a dataset's metadata) was run with.
         Settings added since are filled with what the towel did before they existed: free frames were
-        stepped like held ones, and self-contact was detected before and after the initialisation."""
+        stepped like held ones, self-contact was detected before and after the initialisation, and its
+        DAT truncation ran after every colour."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(saved) - known)
         if unknown:
             raise ValueError(f"saved cloth settings have keys this ClothConfig does not know: {unknown}")
         values = dict(saved)
         values.setdefault("self_contact_detection", "pre_post_init")
+        values.setdefault("self_contact_truncation", "per_colour")
         for name in _SCHEDULE:
             if f"free_{name}" not in values and name in values:
                 values[f"free_{name}"] = values[name]
@@ -192,6 +209,63 @@ def _kernels():
     return _KERNELS
 
 
+_SOLVERS: dict[str, Any] = {}
+
+
+def _solver_class(truncation: str):
+    """Newton's ``SolverVBD``, or (``"per_iteration"``) a subclass that runs the DAT truncation once per
+    VBD iteration instead of after every colour.
+
+    Newton 1.8 cuts every particle's move (since the last self-contact detection) back against the
+    division planes of its contacts after each colour's sweep; with 3 colours that is a quarter of the
+    cloth's time on stacked layers. Here the first colours' sweeps only move their particles (the
+    uncut displacement, applied like the truncation applies its cut one), and the pass after the last
+    colour cuts all of them, so every iteration still ends penetration-free against the planes of
+    the last detection. It overrides two private methods of the pinned Newton
+    (``_solve_particle_iteration``, ``_penetration_free_truncation``); the tests check that it
+    truncates once per iteration on that version."""
+    if truncation == "per_colour":
+        import newton
+
+        return newton.solvers.SolverVBD
+    if truncation in _SOLVERS:
+        return _SOLVERS[truncation]
+    import newton
+    import warp as wp
+    from newton._src.solvers.vbd.particle_vbd_kernels import apply_truncation_ts
+
+    class SolverVBDTruncatePerIteration(newton.solvers.SolverVBD):
+        _sweeping = False  # inside one iteration's colour loop
+        truncations = 0  # full truncation passes run (counted while a graph is captured)
+
+        def _solve_particle_iteration(self, state_in, state_out, contacts, dt):
+            self._sweeping, self._colours_done = True, 0
+            try:
+                super()._solve_particle_iteration(state_in, state_out, contacts, dt)
+            finally:
+                self._sweeping = False
+
+        def _penetration_free_truncation(self, state, contacts):
+            if self._sweeping:
+                self._colours_done += 1
+                if self._colours_done < len(self.model.particle_color_groups):
+                    if not hasattr(self, "_uncut"):
+                        self._uncut = wp.ones(self.model.particle_count, dtype=float, device=self.device)
+                    wp.launch(
+                        apply_truncation_ts,
+                        dim=self.model.particle_count,
+                        inputs=[self.pos_prev_collision_detection, self.particle_displacements, self._uncut, wp.inf],
+                        outputs=[self.particle_displacements, state.particle_q],
+                        device=self.device,
+                    )
+                    return
+            self.truncations += 1
+            super()._penetration_free_truncation(state, contacts)
+
+    _SOLVERS[truncation] = SolverVBDTruncatePerIteration
+    return SolverVBDTruncatePerIteration
+
+
 class NewtonTowel:
     """The towel simulation. Build once; ``reset_flat`` or ``set_positions`` start an episode."""
 
@@ -237,7 +311,7 @@ class NewtonTowel:
             model.soft_contact_mu = cfg.self_mu
             slot = newton.solvers.SolverBase.CollisionSlot
             freq = newton.solvers.SolverBase.CollisionFrequencyType
-            self.solver = newton.solvers.SolverVBD(
+            self.solver = _solver_class(cfg.self_contact_truncation)(
                 model,
                 iterations=cfg.iterations,
                 particle_enable_self_contact=True,

@@ -190,6 +190,44 @@ def test_held_cloth_is_stepped_with_the_held_schedule_and_free_cloth_with_the_fr
         assert q[0, 2] < held["default"][0, 2] - 0.02
 
 
+@pytest.mark.parametrize("truncation", ["per_colour", "per_iteration"])
+def test_a_diagonal_fold_lays_the_flap_on_top_with_either_truncation(truncation):
+    """DAT truncation keeps the layers apart whether it runs after every colour's sweep (Newton's own)
+    or once per VBD iteration: a corner carried over the diagonal to the opposite corner ends with
+    every particle of the flap above the lower layer's particle beneath it. For the once-per-iteration
+    one it also counts the truncation passes recorded in the captured frame: per substep one after
+    the solver's initialisation and one per iteration, not one per colour (so the override of Newton's
+    private methods is in effect on this Newton version)."""
+    towel = NewtonTowel(ClothConfig(self_contact_truncation=truncation))
+    k, iterations, _ = towel.config.schedule(True)
+    colours = len(towel.model.particle_color_groups)
+    if truncation == "per_iteration":
+        assert colours > 1 and towel.solver.truncations == k * (1 + iterations)
+    towel.reset_flat()
+    rest = towel.rest[:, :2]
+    start = int(np.argmin(rest.sum(axis=1)))  # the corner at (-x, -y)
+    corner = towel.positions()[start].copy()
+    assert towel.grasp(corner, 0.005) == 1
+    end = np.array([-corner[0], -corner[1], 0.012])
+    frames = 45
+    for i in range(1, frames + 1):
+        s = 0.5 - 0.5 * math.cos(math.pi * i / frames)
+        point = corner + (end - corner) * s
+        point[2] += 0.12 * math.sin(math.pi * s)
+        towel.frame(point)
+    towel.release()
+    towel.settle()
+    q = towel.positions()
+    cell = towel.config.size / (towel.config.particles_per_side - 1)
+    flap = rest.sum(axis=1) < -cell  # the half that was carried over (the crease's row excluded)
+    lower = rest.sum(axis=1) > cell
+    assert np.isfinite(q).all() and towel.health(box_half=0.35).ok
+    beneath = np.argmin(np.linalg.norm(q[flap, None, :2] - q[None, lower, :2], axis=2), axis=1)
+    # the flap's particles land near their mirror images across the crease (x + y = 0), above the lower half
+    assert np.median(np.linalg.norm(q[flap, :2] + rest[flap, ::-1], axis=1)) < 0.03
+    assert (q[flap, 2] > q[lower][beneath, 2]).all()
+
+
 def test_the_fingers_pinch_the_layers_under_them_not_only_a_raised_particle_beside(sim):
     """Two layers (the towel's right half folded over the left), one particle of the upper layer raised
     1.5 cm beside the pick, as a flap corner that stands up: the fingers close on the surface at the pick
@@ -241,11 +279,12 @@ def test_state_round_trip_reproduces_the_picture(sim):
     again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
     assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
     # a state saved under other cloth settings is refused, naming them: here one saved with the defaults
-    # before 2026-12-15 (3.33 ms x 4), before the free schedule or the detection setting existed (its
-    # free frames were stepped like held ones)
+    # before 2026-12-15 (3.33 ms x 4), before the free schedule, the detection or the truncation setting
+    # existed (its free frames were stepped like held ones, its truncation ran after every colour)
     old = copy.deepcopy(saved)
     old["fabric"]["towel"]["config"].update(substep=1 / 300, substeps_per_frame=10, iterations=4)
-    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection"):
+    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection",
+                "self_contact_truncation"):
         del old["fabric"]["towel"]["config"][key]
     old["fabric"]["towel"]["q"] = old["fabric"]["towel"]["q"] + [0.05, 0.0, 0.0]
     with pytest.raises(ValueError, match="other cloth settings") as refused:
@@ -269,6 +308,10 @@ def test_physics_recorded_before_a_setting_existed_compares_equal_when_nothing_c
     completed = sim.complete_physical_settings(before)
     assert completed != today and completed["cloth"]["free_iterations"] == 4  # as it was then
     assert before["cloth"].get("free_iterations") is None  # the record itself is left as it was
+    # one recorded before the truncation setting existed truncated after every colour, as today's default
+    older = copy.deepcopy(today)
+    del older["cloth"]["self_contact_truncation"]
+    assert sim.complete_physical_settings(older) == today
 
 
 def test_a_saved_cloth_config_is_read_back_with_the_physics_it_was_run_with():
@@ -278,10 +321,12 @@ def test_a_saved_cloth_config_is_read_back_with_the_physics_it_was_run_with():
     assert ClothConfig.from_saved(asdict(current)) == current
     before = {k: v for k, v in asdict(ClothConfig()).items() if not k.startswith("free_")}
     before.pop("self_contact_detection")
+    before.pop("self_contact_truncation")
     before.update(substep=1 / 300, substeps_per_frame=10, iterations=4)
     old = ClothConfig.from_saved(before)
     assert (old.free_substeps_per_frame, old.free_iterations) == (10, 4)
     assert old.self_contact_detection == old.free_self_contact_detection == "pre_post_init"
+    assert old.self_contact_truncation == "per_colour"  # Newton's own, the only one before the setting existed
     with pytest.raises(ValueError, match="keys this ClothConfig does not know: \\['stiffness'\\]"):
         ClothConfig.from_saved({**before, "stiffness": 1.0})
 
@@ -312,6 +357,7 @@ def test_bad_motion_settings_are_refused_by_name(setting):
         {"free_iterations": 0},
         {"substep": 0.0},
         {"self_contact_detection": "never"},
+        {"self_contact_truncation": "per_substep"},
     ],
 )
 def test_bad_cloth_settings_are_refused_by_name(setting):
