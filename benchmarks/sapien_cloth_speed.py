@@ -3,6 +3,7 @@
     python benchmarks/sapien_cloth_speed.py                       # the default settings and the levers
     python benchmarks/sapien_cloth_speed.py --variants=default    # one row
     python benchmarks/sapien_cloth_speed.py --parallel=2          # also folds/hour with 2 envs (ParallelEnv)
+    python benchmarks/sapien_cloth_speed.py --random_folds=50     # also fold statuses of random folds per variant
     python benchmarks/sapien_cloth_speed.py --variants= --profile # only the solver's cost split by kernel
 
 Each variant runs the same fold programs (triangle, double straight, double triangle: five folds of
@@ -12,6 +13,10 @@ the quality: the fabric-mask IoU of each program's end state against the analyti
 exactly), and the peak edge stretch while the towel hangs from the fingers (``NewtonTowel.carry_stretch``:
 cloth barely stretches, so a long edge there is the solver lagging behind the pull). The first
 picture's shader compile and the kernels' compile are outside the timings.
+
+``--random_folds=N`` also runs N random folds per variant (the random policy, a soft reset every 5
+folds, as a collection does) and counts their fold statuses: how often the cloth is flagged
+``SIM_UNSTABLE`` on crumpled, many-layered towels that the goal programs never make.
 
 ``--profile`` splits the cloth's time by what the solver does (elasticity, self-contact detection,
 self-contact forces, DAT truncation, table contact, integration and grasp): the double triangle's
@@ -172,6 +177,32 @@ def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> f
     return workers * folds_per_worker * 3600 / seconds
 
 
+def random_fold_statuses(name: str, resolution: int, folds: int, seed: int) -> dict:
+    """``folds`` random folds of one env with variant ``name``, a soft reset every 5 folds (as
+    ``recipes/collect.py``): how many came back with each fold status, and the seconds per fold."""
+    from collections import Counter
+
+    from torchrl.envs.utils import step_mdp
+
+    from envs import FoldStatus, ResetMode
+    from foldrl.policies import RandomFoldPolicy
+
+    _, cloth_kw, env_kw = VARIANTS[name]
+    env = make_env("sapien", resolution=resolution, cloth=ClothConfig(**cloth_kw), seed=seed,
+                   default_reset=ResetMode.SOFT, max_folds=5, **env_kw)
+    policy = RandomFoldPolicy(seed=seed)
+    td = env.reset()
+    statuses = Counter()
+    t = time.perf_counter()
+    for _ in range(folds):
+        out = env.step(policy(td))
+        statuses[FoldStatus(int(out["next", "fold_status"])).name] += 1
+        td = env.reset() if bool(out["next", "done"]) else step_mdp(out)
+    seconds = time.perf_counter() - t
+    env.close()
+    return {"statuses": dict(statuses), "seconds_per_fold": seconds / folds}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", default=",".join(LEVERS),
@@ -179,11 +210,16 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--parallel", type=int, default=0, help="also measure folds/hour with this many envs")
     parser.add_argument("--profile", action="store_true", help="also split the solver's time by kernel")
+    parser.add_argument("--random_folds", type=int, default=0,
+                        help="also this many random folds per variant from soft resets: fold statuses (SIM_UNSTABLE...)")
+    parser.add_argument("--seed", type=int, default=7, help="seed of the random folds")
     args = parser.parse_args()
     names = [v for v in args.variants.split(",") if v]
     bad = [v for v in names if v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variants {bad}; choose from {sorted(VARIANTS)}")
+    if args.random_folds < 0:
+        raise SystemExit(f"--random_folds must be >= 0, got {args.random_folds}")
     torch.set_num_threads(1)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; one thread per env; "
           f"{args.resolution} px; programs {', '.join(PROGRAMS)} (5 folds) from flat resets")
@@ -207,6 +243,16 @@ def main() -> None:
         print("|---|---|---|")
         for group, (t, n) in sorted(spent.items(), key=lambda kv: -kv[1][0]):
             print(f"| {group} | {100 * t / total:.0f}% | {n} |")
+    if args.random_folds > 0:
+        print()
+        print(f"random folds, a soft reset every 5, {args.random_folds} per variant, seed {args.seed}, one env:")
+        print()
+        print("| variant | fold statuses | s/fold (with the soft resets) |")
+        print("|---|---|---|")
+        for name in names:
+            r = random_fold_statuses(name, args.resolution, args.random_folds, args.seed)
+            counts = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items(), key=lambda kv: -kv[1]))
+            print(f"| {name} | {counts} | {r['seconds_per_fold']:.2f} |", flush=True)
     if args.parallel:
         one = parallel_rate(1, args.resolution)
         many = parallel_rate(args.parallel, args.resolution)
