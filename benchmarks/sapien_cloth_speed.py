@@ -182,23 +182,19 @@ def random_fold_statuses(name: str, resolution: int, folds: int, seed: int) -> d
     ``recipes/collect.py``): how many came back with each fold status, and the seconds per fold."""
     from collections import Counter
 
-    from torchrl.envs.utils import step_mdp
-
     from envs import FoldStatus, ResetMode
     from foldrl.policies import RandomFoldPolicy
 
     _, cloth_kw, env_kw = VARIANTS[name]
     env = make_env("sapien", resolution=resolution, cloth=ClothConfig(**cloth_kw), seed=seed,
                    default_reset=ResetMode.SOFT, max_folds=5, **env_kw)
-    policy = RandomFoldPolicy(seed=seed)
     td = env.reset()
-    statuses = Counter()
     t = time.perf_counter()
-    for _ in range(folds):
-        out = env.step(policy(td))
-        statuses[FoldStatus(int(out["next", "fold_status"])).name] += 1
-        td = env.reset() if bool(out["next", "done"]) else step_mdp(out)
+    # TorchRL's rollout resets the env (a soft reset) whenever an episode of 5 folds ends
+    rollout = env.rollout(folds, RandomFoldPolicy(seed=seed), tensordict=td, auto_reset=False,
+                          break_when_any_done=False)
     seconds = time.perf_counter() - t
+    statuses = Counter(FoldStatus(int(s)).name for s in rollout["next", "fold_status"].reshape(-1))
     env.close()
     return {"statuses": dict(statuses), "seconds_per_fold": seconds / folds}
 

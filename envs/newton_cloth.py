@@ -26,6 +26,7 @@ replays the same graph unless the free schedule differs).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
@@ -209,12 +210,10 @@ def _kernels():
     return _KERNELS
 
 
-_SOLVERS: dict[str, Any] = {}
-
-
-def _solver_class(truncation: str):
-    """Newton's ``SolverVBD``, or (``"per_iteration"``) a subclass that runs the DAT truncation once per
-    VBD iteration instead of after every colour.
+@functools.cache
+def _solver_truncating_per_iteration():
+    """A subclass of Newton's ``SolverVBD`` that runs the DAT truncation once per VBD iteration instead
+    of after every colour (``ClothConfig.self_contact_truncation="per_iteration"``).
 
     Newton 1.8 cuts every particle's move (since the last self-contact detection) back against the
     division planes of its contacts after each colour's sweep; with 3 colours that is a quarter of the
@@ -224,12 +223,6 @@ def _solver_class(truncation: str):
     the last detection. It overrides two private methods of the pinned Newton
     (``_solve_particle_iteration``, ``_penetration_free_truncation``); the tests check that it
     truncates once per iteration on that version."""
-    if truncation == "per_colour":
-        import newton
-
-        return newton.solvers.SolverVBD
-    if truncation in _SOLVERS:
-        return _SOLVERS[truncation]
     import newton
     import warp as wp
     from newton._src.solvers.vbd.particle_vbd_kernels import apply_truncation_ts
@@ -237,6 +230,10 @@ def _solver_class(truncation: str):
     class SolverVBDTruncatePerIteration(newton.solvers.SolverVBD):
         _sweeping = False  # inside one iteration's colour loop
         truncations = 0  # full truncation passes run (counted while a graph is captured)
+
+        def __init__(self, model, **kwargs):
+            super().__init__(model, **kwargs)
+            self._uncut = wp.ones(model.particle_count, dtype=float, device=self.device)
 
         def _solve_particle_iteration(self, state_in, state_out, contacts, dt):
             self._sweeping, self._colours_done = True, 0
@@ -249,8 +246,6 @@ def _solver_class(truncation: str):
             if self._sweeping:
                 self._colours_done += 1
                 if self._colours_done < len(self.model.particle_color_groups):
-                    if not hasattr(self, "_uncut"):
-                        self._uncut = wp.ones(self.model.particle_count, dtype=float, device=self.device)
                     wp.launch(
                         apply_truncation_ts,
                         dim=self.model.particle_count,
@@ -262,7 +257,6 @@ def _solver_class(truncation: str):
             self.truncations += 1
             super()._penetration_free_truncation(state, contacts)
 
-    _SOLVERS[truncation] = SolverVBDTruncatePerIteration
     return SolverVBDTruncatePerIteration
 
 
@@ -311,7 +305,9 @@ class NewtonTowel:
             model.soft_contact_mu = cfg.self_mu
             slot = newton.solvers.SolverBase.CollisionSlot
             freq = newton.solvers.SolverBase.CollisionFrequencyType
-            self.solver = _solver_class(cfg.self_contact_truncation)(
+            per_colour = cfg.self_contact_truncation == "per_colour"
+            solver_class = newton.solvers.SolverVBD if per_colour else _solver_truncating_per_iteration()
+            self.solver = solver_class(
                 model,
                 iterations=cfg.iterations,
                 particle_enable_self_contact=True,
