@@ -11,16 +11,21 @@ images alike:
    ``rotation_step_deg``) with the translation for each rotation from phase correlation (plain and
    Hann-windowed: the window keeps a towel cut by the view's border from pulling the estimate),
    capped at ``max_shift_m``; no motion at all is always a candidate.
-2. **Mismatch map** on the aligned images, over the part of the view that the moved image still
-   covers (what the motion brings in from outside the camera's view was not observed, so it is not
-   counted as bare table): a pixel disagrees if it is fabric in one image and not in the other,
-   or fabric in both but with brightness (HSV value, averaged over the fabric within
+2. **Mismatch map** on the aligned images: a pixel disagrees if it is fabric in one image and not
+   in the other, or fabric in both but with brightness (HSV value, averaged over the fabric within
    ``shade_blur_m``) differing by more than ``shade_tolerance``: stacked layers, hems and crease
-   edges change brightness, so this is the layer-structure check.
+   edges change brightness, so this is the layer-structure check. Goal fabric where the motion
+   brings in the part of the scene that the camera did not see counts as disagreeing, as in the IoU
+   that chose the motion: a state satisfies a goal by showing it, and a towel that lies further out
+   of view than the goal does not show the goal's fabric there. (Leaving that part out of the
+   comparison had passed, at 0.000, 4 of 30 double-triangle trials replayed on the physical backend
+   whose particles lay 1.5-2.5 cm RMS from the goal's after the best rigid motion; the trials passed
+   now lie 0.3-0.8 cm from it: ``docs/sapien_backend.md``.)
 3. Disagreeing regions thinner than ``ignore_thinner_than_m`` are dropped (a morphological
    opening): they are the sub-centimetre slivers that any two executions of the same folds differ
-   by. What remains, as a fraction of the goal's fabric area, is the **mismatch**; the state
-   satisfies the goal iff ``mismatch <= max_mismatch``.
+   by, and the thin strip along the view's border that a small motion brings in. What remains, as a
+   fraction of the goal's fabric area, is the **mismatch**; the state satisfies the goal iff
+   ``mismatch <= max_mismatch``.
 
 ``iou`` is reported besides, unregistered, as the paper's progress measure (its Fig. 4).
 
@@ -181,15 +186,14 @@ class SuccessMeasure:
         matrix, angle, shift = self._register(cur_mask, goal)
         h, w = cur_mask.shape
         aligned = cv2.warpAffine(cur_mask, matrix, (w, h), flags=cv2.INTER_LINEAR) > 0.5
-        # where the moved image has no pixel (brought in from outside the camera's view) nothing was observed:
-        # it is left out of the comparison rather than counted as bare table
-        seen = cv2.warpAffine(np.ones((h, w), np.uint8), matrix, (w, h), flags=cv2.INTER_NEAREST) > 0
+        # where the moved image has no pixel (brought in from outside the camera's view) it shows no fabric:
+        # goal fabric there is not shown, so it disagrees (strips thinner than the opening's width drop out)
         value = cv2.warpAffine(cur_value, matrix, (w, h), flags=cv2.INTER_LINEAR)
         sigma = self.shade_blur_m / self.working_pixel_m
         value = _smoothed_value(value, aligned, sigma)
         goal_value = _smoothed_value(goal.work_value, goal.work_mask, sigma)
         both = aligned & goal.work_mask
-        differ = seen & ((aligned ^ goal.work_mask) | (both & (np.abs(value - goal_value) > self.shade_tolerance)))
+        differ = (aligned ^ goal.work_mask) | (both & (np.abs(value - goal_value) > self.shade_tolerance))
         differ = cv2.morphologyEx(differ.astype(np.uint8), cv2.MORPH_OPEN, self._kernel()).astype(bool)
         mismatch = float(differ.sum() / goal.work_mask.sum())
         return GoalScore(

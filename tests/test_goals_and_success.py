@@ -128,32 +128,37 @@ def test_a_goal_is_made_only_from_a_program_run_whose_folds_all_came_out_ok():
         make_goal(env, off, attempts=1)
 
 
-def test_a_goal_at_the_edge_of_the_view_is_not_failed_for_the_part_out_of_view(env):
-    """Registration moves the current image; what it brings in from outside the camera's view was not
-    observed, so it is left out of the comparison instead of counting as bare table. The double triangle
-    lies along the towel's left edge, 1.5 cm inside the view: the same fold 2.5 cm further left (part of
-    it out of view) is that goal, and a wrong fold there still is not."""
+def test_a_goal_at_the_edge_of_the_view_counts_only_what_is_shown(env):
+    """Registration moves the current image; goal fabric where it brings in the unseen part of the scene
+    is not shown, so it disagrees, but a strip thinner than the measure's opening (1.2 cm) drops out.
+    The double triangle lies along the towel's left edge, 1 cm inside the view: the same fold 1.5 cm
+    further left (part of it out of view) is that goal; 2.6 cm further left, a fifth of it out of view,
+    it no longer shows the goal's layered left edge; a wrong fold there is no goal either."""
     goal = run_program(env, "double_triangle")
     measure = env.success_measure
     template = measure.prepare(goal.pixels, None, env.camera)
     px = env.camera.pixel_size
     cols = np.nonzero(goal.fabric_mask.any(axis=0))[0]
     assert cols.min() * px < 0.02  # the goal reaches within 2 cm of the view's left border
-    shift = int(round(0.025 / px))
     table = goal.pixels[0, 0]
 
-    def shifted_left(pixels):
+    def shifted_left(pixels, metres):
+        shift = int(round(metres / px))
         img = np.empty_like(pixels)
         img[:, :-shift] = pixels[:, shift:]
         img[:, -shift:] = table
         return img, env.fabric_colour.mask(img)
 
-    img, mask = shifted_left(goal.pixels)
-    assert mask.sum() < 0.9 * goal.fabric_mask.sum()  # a tenth of the fabric and more left the view
+    img, mask = shifted_left(goal.pixels, 0.015)
+    assert mask.sum() < 0.95 * goal.fabric_mask.sum()  # some of the fabric left the view
     score = measure.score(img, mask, template, env.camera)
-    assert score.success, score
+    assert score.success and score.mismatch == 0.0, score
+    img, mask = shifted_left(goal.pixels, 0.026)
+    assert mask.sum() < 0.85 * goal.fabric_mask.sum()
+    score = measure.score(img, mask, template, env.camera)
+    assert not score.success and score.mismatch > 3 * measure.max_mismatch, score
     wrong = run_program(env, "double_straight")
-    img, mask = shifted_left(wrong.pixels)
+    img, mask = shifted_left(wrong.pixels, 0.015)
     assert not measure.score(img, mask, template, env.camera).success
 
 
