@@ -12,6 +12,14 @@ median seconds per fold of the trials (each program's wall time from its reset, 
 variants in one command to compare them side by side). With
 ``--sheets`` it also writes, per variant, seed and goal, a picture of the goal beside every trial's end.
 ``tests/test_sapien_goals.py`` asserts the bar for the defaults (seed 1).
+
+The image measure is checked against the simulator's state: each trial's towel is compared with the
+goal's particle by particle (the same mesh), after the rigid motion in the table's plane that fits them
+best (``state_rms``: RMS distance in cm, heights included). A second table gives, per goal, the largest
+state RMS among the trials the measure passed and the smallest among those it failed: where they
+overlap, the image verdict and the state disagree. ``--save`` keeps every goal and trial (images and
+particle positions, ``<variant>_seed<k>_<goal>.npz``), so another measure can score the same trials
+without simulating them again.
 """
 
 from __future__ import annotations
@@ -23,6 +31,8 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
@@ -31,11 +41,24 @@ from envs.newton_cloth import ClothConfig  # noqa: E402
 from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
 from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 
+
+def state_rms(q, goal_q) -> float:
+    """RMS distance (m) between two towel states' particles after the rigid motion in the table's plane
+    (rotation and shift, least squares) that brings ``q`` closest to ``goal_q``; heights as they are."""
+    a, b = q[:, :2] - q[:, :2].mean(axis=0), goal_q[:, :2] - goal_q[:, :2].mean(axis=0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    rot = u @ np.diag([1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    d2 = ((a @ rot - b) ** 2).sum(axis=1) + (q[:, 2] - goal_q[:, 2]) ** 2
+    return float(np.sqrt(d2.mean()))
+
+
 def run(
-    variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float]
-) -> dict[str, list[float] | None]:
-    """Each goal's trial mismatches (None: no goal could be made); appends each trial's seconds per fold
-    (wall time of the whole program from its reset, divided by its folds) to ``seconds_per_fold``."""
+    variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float],
+    save: Path | None = None,
+) -> dict[str, tuple[list[float], list[float]] | None]:
+    """Each goal's trial mismatches and state RMS (m) (None: no goal could be made); appends each trial's
+    seconds per fold (wall time of the whole program from its reset, divided by its folds) to
+    ``seconds_per_fold``."""
     _, cloth_kw, env_kw = VARIANTS[variant]
     env = make_env("sapien", resolution=64, seed=seed, cloth=ClothConfig(**cloth_kw), **env_kw)
     out = {}
@@ -47,16 +70,27 @@ def run(
                 print(f"  {variant} seed {seed}: {err}", flush=True)
                 out[goal] = None
                 continue
-            pictures, titles, mismatches = [upscale(made.pixels, 128)], ["goal"], []
+            goal_q = env.towel.positions().copy()
+            pictures, titles, mismatches, rms, ends, end_qs = [upscale(made.pixels, 128)], ["goal"], [], [], [], []
             for i in range(trials):
                 t0 = time.perf_counter()
                 result = run_program(env, goal, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
                 seconds_per_fold.append((time.perf_counter() - t0) / len(result.statuses))
                 mismatches.append(float(result.final["goal_mismatch"]))
+                end_qs.append(env.towel.positions().copy())
+                rms.append(state_rms(end_qs[-1], goal_q))
+                ends.append(result.pixels)
                 pictures.append(upscale(result.pixels, 128))
                 titles.append(f"{i}: {mismatches[-1]:.3f}")
-            out[goal] = mismatches
-            print(f"  {variant} seed {seed} {goal}: " + " ".join(f"{m:.3f}" for m in mismatches), flush=True)
+            out[goal] = (mismatches, rms)
+            print(f"  {variant} seed {seed} {goal}: " + " ".join(f"{m:.3f} ({100 * r:.1f} cm)" for m, r in zip(mismatches, rms)),
+                  flush=True)
+            if save is not None:
+                save.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(
+                    save / f"{variant}_seed{seed}_{goal}.npz", goal_pixels=made.pixels, goal_positions=goal_q,
+                    pixels=np.stack(ends), positions=np.stack(end_qs), mismatch=np.array(mismatches),
+                )
             if sheets is not None:
                 sheets.mkdir(parents=True, exist_ok=True)
                 save_png(sheets / f"{variant}_seed{seed}_{goal}.png", image_sheet(pictures, titles, columns=6))
@@ -72,6 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--sheets", default="", help="folder for the goal-and-trials pictures (none if empty)")
+    ap.add_argument("--save", default="", help="folder for every goal's and trial's images and particles (none if empty)")
     args = ap.parse_args(argv)
     variants = [v for v in args.variants.split(",") if v]
     goals = list(PAPER_GOALS) if args.goals == "paper" else [g for g in args.goals.split(",") if g]
@@ -85,13 +120,15 @@ def main(argv=None) -> int:
     if args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     sheets = Path(args.sheets) if args.sheets else None
+    save = Path(args.save) if args.save else None
     start = time.time()
     rows = []
     for variant in variants:
-        pooled, seconds = {g: [] for g in goals}, []
+        pooled, seconds = {g: ([], []) for g in goals}, []
         for seed in seeds:
-            for goal, mismatches in run(variant, seed, goals, args.trials, sheets, seconds).items():
-                pooled[goal] = None if mismatches is None or pooled[goal] is None else pooled[goal] + mismatches
+            for goal, got in run(variant, seed, goals, args.trials, sheets, seconds, save).items():
+                had = pooled[goal]
+                pooled[goal] = None if got is None or had is None else (had[0] + got[0], had[1] + got[1])
         rows.append((variant, pooled, seconds))
     threshold = SuccessMeasure().max_mismatch  # the env's measure: the default
     print(f"\nGoal programs from jittered flat starts, 64 px, seeds {seeds}, {args.trials} trials per seed; "
@@ -100,11 +137,26 @@ def main(argv=None) -> int:
     print("|---|---|" + "---|" * (len(goals) + 2))
     first = statistics.median(rows[0][2]) if rows[0][2] else float("nan")
     for variant, pooled, seconds in rows:
-        cells = ["no goal (a fold of its program flagged)" if ms is None else
-                 f"{sum(m <= threshold for m in ms)}/{len(ms)} (worst {max(ms):.2f})" for ms in pooled.values()]
+        cells = ["no goal (a fold of its program flagged)" if got is None else
+                 f"{sum(m <= threshold for m in got[0])}/{len(got[0])} (worst {max(got[0]):.2f})" for got in pooled.values()]
         median = statistics.median(seconds) if seconds else float("nan")
         cells += [f"{median:.2f}", f"{median / first:.2f}x"]
         print(f"| {variant} | {VARIANTS[variant][0]} | " + " | ".join(cells) + " |")
+    print("\nThe measure's verdicts against the towel's state (RMS distance to the goal's particles after the best rigid "
+          "motion, cm): the largest among the trials it passed / the smallest among those it failed\n")
+    print("| variant | " + " | ".join(goals) + " |")
+    print("|---|" + "---|" * len(goals))
+    for variant, pooled, _ in rows:
+        cells = []
+        for got in pooled.values():
+            if got is None:
+                cells.append("no goal")
+                continue
+            passed = [r for m, r in zip(*got) if m <= threshold]
+            failed = [r for m, r in zip(*got) if m > threshold]
+            cells.append(f"{100 * max(passed):.1f}" if passed else "none passed")
+            cells[-1] += f" / {100 * min(failed):.1f}" if failed else " / none failed"
+        print(f"| {variant} | " + " | ".join(cells) + " |")
     return 0
 
 
