@@ -44,7 +44,7 @@ from envs.newton_cloth import ClothConfig  # noqa: E402
 from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 
 PROGRAMS = ("triangle", "double_straight", "double_triangle")
-LEVERS = ("default", "free3.3_it4", "detect_once", "sub3.3_it4", "move0.7", "fixed_settle", "grid15")
+LEVERS = ("default", "fine", "free3.3_it4", "detect_once", "sub3.3_it4", "move0.7", "fixed_settle", "grid15")
 
 
 def _ideal_masks(resolution: int) -> dict[str, np.ndarray]:

@@ -2,7 +2,10 @@
 (``sapien_cloth_speed.py``: seconds per fold; ``sapien_goal_repeatability.py``: goal repeatability),
 so that a variant's name means the same settings in every table of ``docs/sapien_backend.md``.
 
-Each entry: name -> (what changes against the defaults, ``ClothConfig`` overrides, env overrides).
+Each entry: name -> (what changes, ``ClothConfig`` overrides, env overrides). Every variant but
+``default`` changes ``fine``, the defaults of 2026-12-15 (1.67 ms x 3 VBD iterations throughout,
+self-contact detected before and after the solver's initialisation), as they were measured then;
+``fast`` is those settings' two faster schedules, the defaults since 2026-12-16.
 """
 
 from __future__ import annotations
@@ -12,8 +15,10 @@ _OLD_STEPS = {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "fr
 _DETECT_ONCE = {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}
 _FREE_COARSE = {"free_substeps_per_frame": 10, "free_iterations": 4}
 
-VARIANTS: dict[str, tuple[str, dict, dict]] = {
-    "default": ("defaults (11x11 + cell centres, 1.67 ms x 3 iterations throughout, settle on p98 speed)", {}, {}),
+_FINE = {"free_substeps_per_frame": 20, "free_iterations": 3, "self_contact_detection": "pre_post_init",
+         "free_self_contact_detection": "pre_post_init"}
+
+_CHANGES: dict[str, tuple[str, dict, dict]] = {
     # cloth steps
     "sub3.3_it4": ("3.33 ms substeps with 4 VBD iterations throughout (the defaults before 2026-12-15)",
                    _OLD_STEPS, {}),
@@ -55,4 +60,12 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "bend1": ("bending stiffness 1 (default 5)", {"bend_ke": 1.0}, {}),
     "table_ke1e6": ("table contact stiffness 1e6 (default 1e5)", {"table_ke": 1.0e6}, {}),
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
+}
+
+VARIANTS: dict[str, tuple[str, dict, dict]] = {
+    "default": ("defaults (11x11 + cell centres, 1.67 ms x 3 while held, 3.33 ms x 4 free, self-contact detected "
+                "once per substep, settle on p98 speed)", {}, {}),
+    "fine": ("the defaults before 2026-12-16: 1.67 ms x 3 throughout, self-contact detected twice per substep",
+             _FINE, {}),
+    **{name: (change, {**_FINE, **cloth}, env) for name, (change, cloth, env) in _CHANGES.items()},
 }

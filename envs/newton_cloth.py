@@ -53,11 +53,13 @@ class ClothConfig:
     substep: float = 1.0 / 600.0
     substeps_per_frame: int = 20  # one frame: 33 ms
     iterations: int = 3
-    # frames with nothing grasped (the fall after a release, the settle, resets) may be stepped with
-    # their own substeps and iterations; by default like held ones. 10 and 4 (3.33 ms x 4) make a fold
-    # ~15% faster, but repeated the four-layer goals a little less often (docs/sapien_backend.md)
-    free_substeps_per_frame: int = 20
-    free_iterations: int = 3
+    # frames with nothing grasped (the fall after a release, the settle, resets) are stepped with their
+    # own substeps and iterations: nothing pulls on the cloth then, so 3.33 ms x 4 (the held frames'
+    # small substeps are there for the fingers' pull). Since 2026-12-16, with self-contact detected
+    # once per substep: together ~0.8x the time per fold of 1.67 ms x 3 throughout with detection
+    # twice (the defaults before), and the four-layer goals repeated at least as often (docs/sapien_backend.md)
+    free_substeps_per_frame: int = 10
+    free_iterations: int = 4
     self_contact_margin: float = 0.0025
     self_contact_gap: float = 0.00125
     particle_radius: float = 0.002
@@ -65,13 +67,13 @@ class ClothConfig:
     contact_filter_rings: int = 1  # self-contact ignored between elements this many mesh rings apart
     # when self-contact is detected in a substep: "pre_post_init" (before and after the solver's
     # initialisation) or "pre_init" (once, before it); the first for held frames, the second for free ones
-    self_contact_detection: str = "pre_post_init"
-    free_self_contact_detection: str = "pre_post_init"
+    self_contact_detection: str = "pre_init"
+    free_self_contact_detection: str = "pre_init"
     # when VBD's DAT truncation cuts the particles' moves back so that no layer passes through another:
     # "per_colour" (Newton's own: after every colour's sweep) or "per_iteration" (once, after the last
-    # colour's sweep; the earlier colours' moves are applied uncut and cut with it). The second is ~20%
-    # faster per fold; it repeated the double triangle as often in the benchmark, but 8/10 in the
-    # seed-0 calibration (docs/sapien_backend.md), so it is not the default
+    # colour's sweep; the earlier colours' moves are applied uncut and cut with it). The second made a
+    # fold of the defaults before 2026-12-16 0.79-0.84x as long, but repeated the double triangle
+    # less often than today's defaults (docs/sapien_backend.md), so it is not the default
     self_contact_truncation: str = "per_colour"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4

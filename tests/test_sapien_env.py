@@ -162,12 +162,12 @@ def test_unreachable_grasp_is_reported_not_raised(sim):
 def test_held_cloth_is_stepped_with_the_held_schedule_and_free_cloth_with_the_free_one():
     """Frames while the fingers hold the towel run the small substeps (``substeps_per_frame``,
     ``iterations``); frames with nothing held run ``free_substeps_per_frame`` x ``free_iterations``.
-    Three towels: the defaults, one with other free settings and one with other held settings, all
-    given the same lift of a corner and drop. The CPU solve is deterministic, so the same schedule
-    gives the same positions to the bit."""
+    Three towels: the defaults, one with other free settings (those of held frames) and one with other
+    held settings, all given the same lift of a corner and drop. The CPU solve is deterministic, so
+    the same schedule gives the same positions to the bit."""
     towels = {
         "default": NewtonTowel(),
-        "other_free": NewtonTowel(ClothConfig(free_substeps_per_frame=10, free_iterations=4)),
+        "other_free": NewtonTowel(ClothConfig(free_substeps_per_frame=20, free_iterations=3)),
         "other_held": NewtonTowel(ClothConfig(iterations=4)),
     }
     held, dropped = {}, {}
@@ -201,8 +201,9 @@ def test_a_diagonal_fold_lays_the_flap_on_top_with_either_truncation(truncation)
     towel = NewtonTowel(ClothConfig(self_contact_truncation=truncation))
     k, iterations, _ = towel.config.schedule(True)
     colours = len(towel.model.particle_color_groups)
-    if truncation == "per_iteration":
-        assert colours > 1 and towel.solver.truncations == k * (1 + iterations)
+    if truncation == "per_iteration":  # both schedules' frames were captured (held, then free)
+        k_free, iterations_free, _ = towel.config.schedule(False)
+        assert colours > 1 and towel.solver.truncations == k * (1 + iterations) + k_free * (1 + iterations_free)
     towel.reset_flat()
     rest = towel.rest[:, :2]
     start = int(np.argmin(rest.sum(axis=1)))  # the corner at (-x, -y)
@@ -291,22 +292,27 @@ def test_state_round_trip_reproduces_the_picture(sim):
         sim.set_state(old)
     message = str(refused.value)
     assert "substep 0.00333" in message and "(this env: 0.00166" in message
-    assert "free_substeps_per_frame 10 (this env: 20)" in message and "free_iterations 4 (this env: 3)" in message
+    assert "self_contact_detection 'pre_post_init' (this env: 'pre_init')" in message  # detected twice then
     assert "ClothConfig.from_saved(state['fabric']['towel']['config'])" in message
     assert np.abs(sim.towel.positions() - saved["fabric"]["towel"]["q"]).max() < 1e-6  # nothing was restored
 
 
 def test_physics_recorded_before_a_setting_existed_compares_equal_when_nothing_changed(sim):
-    """A dataset session recorded before the free schedule existed ran the physics of today's defaults
-    (free frames stepped like held ones): completed, it equals today's record; a real change does not."""
+    """A dataset session recorded before the free schedule and the detection setting existed ran free
+    frames like held ones, detecting self-contact twice per substep: completed, it equals the record of
+    an env run that way today; a real change does not, and neither do today's defaults."""
     today = sim.physical_settings()
-    before = copy.deepcopy(today)
-    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection"):
+    then = copy.deepcopy(today)
+    then["cloth"] = asdict(ClothConfig(free_substeps_per_frame=20, free_iterations=3, self_contact_detection="pre_post_init",
+                                       free_self_contact_detection="pre_post_init"))
+    before = copy.deepcopy(then)
+    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection"):
         del before["cloth"][key]
-    assert before != today and sim.complete_physical_settings(before) == today
+    assert before != then and sim.complete_physical_settings(before) == then
+    assert sim.complete_physical_settings(before) != today  # today's defaults step free frames coarser
     before["cloth"]["iterations"] = 4
     completed = sim.complete_physical_settings(before)
-    assert completed != today and completed["cloth"]["free_iterations"] == 4  # as it was then
+    assert completed != then and completed["cloth"]["free_iterations"] == 4  # as it was then
     assert before["cloth"].get("free_iterations") is None  # the record itself is left as it was
     # one recorded before the truncation setting existed truncated after every colour, as today's default
     older = copy.deepcopy(today)
