@@ -15,11 +15,11 @@ variants in one command to compare them side by side). With
 
 The image measure is checked against the simulator's state: each trial's towel is compared with the
 goal's particle by particle (the same mesh), after the rigid motion in the table's plane that fits them
-best (``state_rms``: RMS distance in cm, heights included). A second table gives, per goal, the largest
+best (``state_rms``: the RMS distance, heights included, printed in cm). A second table gives, per goal, the largest
 state RMS among the trials the measure passed and the smallest among those it failed: where they
 overlap, the image verdict and the state disagree. ``--save`` keeps every goal and trial (images and
 particle positions, ``<variant>_seed<k>_<goal>.npz``), so another measure can score the same trials
-without simulating them again.
+without simulating them again; it refuses a folder that already holds one of those files.
 """
 
 from __future__ import annotations
@@ -121,6 +121,11 @@ def main(argv=None) -> int:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     sheets = Path(args.sheets) if args.sheets else None
     save = Path(args.save) if args.save else None
+    if save is not None:
+        kept = [str(save / f"{v}_seed{k}_{g}.npz") for v in variants for k in seeds for g in goals
+                if (save / f"{v}_seed{k}_{g}.npz").exists()]
+        if kept:
+            ap.error(f"--save={args.save} already holds {kept}: saved trials are not overwritten; choose another folder")
     start = time.time()
     rows = []
     for variant in variants:
