@@ -52,6 +52,11 @@ def state_rms(q, goal_q) -> float:
     return float(np.sqrt(d2.mean()))
 
 
+def saved_trials_path(save: Path, variant: str, seed: int, goal: str) -> Path:
+    """Where ``--save`` keeps one variant's, seed's and goal's goal and trials."""
+    return save / f"{variant}_seed{seed}_{goal}.npz"
+
+
 def run(
     variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float],
     save: Path | None = None,
@@ -88,7 +93,7 @@ def run(
             if save is not None:
                 save.mkdir(parents=True, exist_ok=True)
                 np.savez_compressed(
-                    save / f"{variant}_seed{seed}_{goal}.npz", goal_pixels=made.pixels, goal_positions=goal_q,
+                    saved_trials_path(save, variant, seed, goal), goal_pixels=made.pixels, goal_positions=goal_q,
                     pixels=np.stack(ends), positions=np.stack(end_qs), mismatch=np.array(mismatches),
                 )
             if sheets is not None:
@@ -122,8 +127,8 @@ def main(argv=None) -> int:
     sheets = Path(args.sheets) if args.sheets else None
     save = Path(args.save) if args.save else None
     if save is not None:
-        kept = [str(save / f"{v}_seed{k}_{g}.npz") for v in variants for k in seeds for g in goals
-                if (save / f"{v}_seed{k}_{g}.npz").exists()]
+        planned = (saved_trials_path(save, v, k, g) for v in variants for k in seeds for g in goals)
+        kept = [str(path) for path in planned if path.exists()]
         if kept:
             ap.error(f"--save={args.save} already holds {kept}: saved trials are not overwritten; choose another folder")
     start = time.time()

@@ -24,10 +24,10 @@ _CHANGES: dict[str, tuple[str, dict, dict]] = {
                    _OLD_STEPS, {}),
     "it2": ("2 VBD iterations (default 3)", {"iterations": 2, "free_iterations": 2}, {}),
     "free3.3_it4": ("frames with nothing held (the fall after the release, the settle) at 3.33 ms with 4 "
-                    "iterations (default: like held ones, 1.67 ms x 3)", _FREE_COARSE, {}),
+                    "iterations (fine: like held ones, 1.67 ms x 3)", _FREE_COARSE, {}),
     "free3.3_it3": ("frames with nothing held at 3.33 ms with 3 iterations",
                     {"free_substeps_per_frame": 10, "free_iterations": 3}, {}),
-    "detect_once": ("self-contact detected once per substep, before the solver's initialisation (default: "
+    "detect_once": ("self-contact detected once per substep, before the solver's initialisation (fine: "
                     "before and after)", _DETECT_ONCE, {}),
     "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
                          {"self_contact_detection": "pre_init"}, {}),

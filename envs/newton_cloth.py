@@ -5,23 +5,24 @@ and return metres in the table frame: ``x, y`` on the table top centred on the w
 from the table top.
 
 Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
-an odd particle grid (folds along triangle edges); 1.67 ms substeps with 3 VBD iterations (against
-3.33 ms x 4 the towel follows the fingers instead of stretching 1.5-1.8x behind them, and the
-four-layer goals repeat, at 1.3x the time); self-contact detected before and after the solver's
-initialisation (once, before it, is ~10% faster and repeated the double triangle a little less
-often); frames with nothing held may run a coarser schedule of their own (``free_*``; 3.33 ms x 4
-is ~15% faster per fold, not the default either: it too repeated the four-layer goals a little
-less often); VBD's DAT truncation (which keeps the layers from passing through each other) may run
-once per VBD iteration instead of after each of its 3 colours (``self_contact_truncation=
-"per_iteration"``: ~20% faster per fold, and repeated the double triangle as often in the benchmark,
-but 8/10 in the seed-0 calibration, so not the default either); the VBD colouring without bending
-constraints; Warp graph capture of one frame of
-each schedule (CPU too: half the cost of launching the kernels one by one); and settle detection
-on the 98th percentile of particle speed instead of a fixed settle time.
+an odd particle grid (folds along triangle edges); 1.67 ms substeps with 3 VBD iterations while the
+fingers hold the towel (against 3.33 ms x 4 the towel follows the fingers instead of stretching
+1.5-1.8x behind them, and the four-layer goals repeat, at 1.3x the time); frames with nothing held
+on a coarser schedule of their own (``free_*``: 3.33 ms x 4) and self-contact detected once per
+substep, before the solver's initialisation (together 0.76x the time per fold of 1.67 ms x 3
+throughout with detection before and after, and the double triangle repeated more often: the
+defaults since 2026-12-16); VBD's DAT truncation (which keeps the layers from passing through each
+other) may run once per VBD iteration instead of after each of its 3 colours
+(``self_contact_truncation="per_iteration"``: 0.79-0.84x per fold of the defaults before 2026-12-16,
+but it repeated the double triangle less often than today's defaults, so not the default); the VBD
+colouring without bending constraints; Warp graph capture of one frame of each schedule (CPU too:
+half the cost of launching the kernels one by one); and settle detection on the 98th percentile of
+particle speed instead of a fixed settle time.
 
 The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
-by a kernel inside the captured frame, so one graph serves every held phase of a fold (a free frame
-replays the same graph unless the free schedule differs).
+by a kernel inside the captured frame, so one graph serves every held phase of a fold (free frames
+have a graph of their own when the free schedule differs, as at the defaults; otherwise they replay
+the held one).
 """
 
 from __future__ import annotations
