@@ -5,7 +5,8 @@ so that a variant's name means the same settings in every table of ``docs/sapien
 Each entry: name -> (what changes, ``ClothConfig`` overrides, env overrides). Every variant but
 ``default`` changes ``fine``, the defaults of 2026-12-15 (1.67 ms x 3 VBD iterations throughout,
 self-contact detected before and after the solver's initialisation), as they were measured then;
-``fast`` is those settings' two faster schedules, the defaults since 2026-12-16.
+``fast`` is those settings' two faster schedules, the defaults since 2026-12-16. The variants named
+``fast+...`` (measured from 2026-12-17 on) change ``fast`` instead.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ _OLD_STEPS = {"substep": 1 / 300, "substeps_per_frame": 10, "iterations": 4, "fr
               "free_iterations": 4}
 _DETECT_ONCE = {"self_contact_detection": "pre_init", "free_self_contact_detection": "pre_init"}
 _FREE_COARSE = {"free_substeps_per_frame": 10, "free_iterations": 4}
+_FAST = {**_DETECT_ONCE, **_FREE_COARSE}
 
 _FINE = {"free_substeps_per_frame": 20, "free_iterations": 3, "self_contact_detection": "pre_post_init",
          "free_self_contact_detection": "pre_post_init"}
@@ -32,7 +34,7 @@ _CHANGES: dict[str, tuple[str, dict, dict]] = {
     "held_detect_once": ("self-contact detected once per substep while the fingers hold the towel",
                          {"self_contact_detection": "pre_init"}, {}),
     "fast": ("both faster schedules: self-contact detected once per substep, frames with nothing held at "
-             "3.33 ms x 4", {**_DETECT_ONCE, **_FREE_COARSE}, {}),
+             "3.33 ms x 4", _FAST, {}),
     "trunc_iter": ("DAT truncation once per VBD iteration, after the last colour's sweep (default: after every "
                    "colour's)", {"self_contact_truncation": "per_iteration"}, {}),
     "gap3.75": ("self-contact detected 3.75 mm beyond the contact distance (default 1.25 mm)",
@@ -62,10 +64,20 @@ _CHANGES: dict[str, tuple[str, dict, dict]] = {
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }
 
+# changes of ``fast`` (the defaults since 2026-12-16), measured from 2026-12-17 on
+_ON_FAST: dict[str, tuple[str, dict, dict]] = {
+    "fast+move1.3": ("slower carries: 1.3 s per 13 cm (default 0.9)", {}, {"move_time": 1.3}),
+    "fast+lift0.3": ("carry height 0.3 x distance (default 0.4)", {}, {"lift_ratio": 0.3}),
+    "fast+lift0.25": ("carry height 0.25 x distance (default 0.4)", {}, {"lift_ratio": 0.25}),
+    "fast+grasp2.3": ("grasp radius 2.3 cm (default 1.6)", {}, {"grasp_radius": 0.023}),
+    "fast+grasp2.6": ("grasp radius 2.6 cm (default 1.6)", {}, {"grasp_radius": 0.026}),
+}
+
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "default": ("defaults (11x11 + cell centres, 1.67 ms x 3 while held, 3.33 ms x 4 free, self-contact detected "
                 "once per substep, settle on p98 speed)", {}, {}),
     "fine": ("the defaults before 2026-12-16: 1.67 ms x 3 throughout, self-contact detected twice per substep",
              _FINE, {}),
     **{name: (change, {**_FINE, **cloth}, env) for name, (change, cloth, env) in _CHANGES.items()},
+    **{name: (change, {**_FINE, **_FAST, **cloth}, env) for name, (change, cloth, env) in _ON_FAST.items()},
 }
