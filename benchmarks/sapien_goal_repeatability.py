@@ -3,6 +3,7 @@
     python benchmarks/sapien_goal_repeatability.py                                  # defaults, d) e) f), seeds 0 and 1
     python benchmarks/sapien_goal_repeatability.py --variants=default,lift0.5,move1.3
     python benchmarks/sapien_goal_repeatability.py --goals=paper --seeds=1 --sheets=runs/repeatability
+    python benchmarks/sapien_goal_repeatability.py --goals=double_triangle --seeds=4 --double_triangle_pick=0.014,0
 
 For each variant and seed, one env (64 px) makes each goal with ``make_goal`` (the program from the
 exact flat start) and then runs the same program from ``--trials`` jittered flat starts (+-2 deg, +-4 mm),
@@ -36,7 +37,7 @@ import numpy as np
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
-from envs.goals import GOALS, PAPER_GOALS, GoalProgramFailed, make_goal, run_program  # noqa: E402
+from envs.goals import GOALS, PAPER_GOALS, FoldProgram, GoalProgramFailed, double_triangle, make_goal, run_program  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
 from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
 from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
@@ -59,18 +60,19 @@ def saved_trials_path(save: Path, variant: str, seed: int, goal: str) -> Path:
 
 def run(
     variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float],
-    save: Path | None = None,
+    save: Path | None = None, programs: dict[str, FoldProgram] | None = None,
 ) -> dict[str, tuple[list[float], list[float]] | None]:
     """Each goal's trial mismatches and state RMS (m) (None: no goal could be made); appends each trial's
     seconds per fold (wall time of the whole program from its reset, divided by its folds) to
-    ``seconds_per_fold``."""
+    ``seconds_per_fold``. ``programs`` runs other programs under some goals' names."""
     _, cloth_kw, env_kw = VARIANTS[variant]
     env = make_env("sapien", resolution=64, seed=seed, cloth=ClothConfig(**cloth_kw), **env_kw)
     out = {}
     try:
         for goal in goals:
+            program = (programs or {}).get(goal, goal)
             try:
-                made = make_goal(env, goal)
+                made = make_goal(env, program)
             except GoalProgramFailed as err:  # no clean run to make the goal from: nothing to compare with
                 print(f"  {variant} seed {seed}: {err}", flush=True)
                 out[goal] = None
@@ -79,7 +81,7 @@ def run(
             pictures, titles, mismatches, rms, ends, end_qs = [upscale(made.pixels, 128)], ["goal"], [], [], [], []
             for i in range(trials):
                 t0 = time.perf_counter()
-                result = run_program(env, goal, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
+                result = run_program(env, program, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
                 seconds_per_fold.append((time.perf_counter() - t0) / len(result.statuses))
                 mismatches.append(float(result.final["goal_mismatch"]))
                 end_qs.append(env.towel.positions().copy())
@@ -112,6 +114,9 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--sheets", default="", help="folder for the goal-and-trials pictures (none if empty)")
     ap.add_argument("--save", default="", help="folder for every goal's and trial's images and particles (none if empty)")
+    ap.add_argument("--double_triangle_pick", default="", metavar="ALONG,ACROSS",
+                    help="the double triangle's second pick, metres in from the triangle's tip along the first crease "
+                         "and across it (default: the program's, 0.045,0.0225; 0.014,0 picks at the tip, as before 2026-12-17)")
     args = ap.parse_args(argv)
     variants = [v for v in args.variants.split(",") if v]
     goals = list(PAPER_GOALS) if args.goals == "paper" else [g for g in args.goals.split(",") if g]
@@ -124,6 +129,12 @@ def main(argv=None) -> int:
         ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
     if args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
+    programs = {}
+    if args.double_triangle_pick:
+        try:
+            programs["double_triangle"] = double_triangle(*(float(x) for x in args.double_triangle_pick.split(",", 1)))
+        except (TypeError, ValueError) as err:
+            ap.error(f"--double_triangle_pick={args.double_triangle_pick!r}: {err}")
     sheets = Path(args.sheets) if args.sheets else None
     save = Path(args.save) if args.save else None
     if save is not None:
@@ -136,11 +147,13 @@ def main(argv=None) -> int:
     for variant in variants:
         pooled, seconds = {g: ([], []) for g in goals}, []
         for seed in seeds:
-            for goal, got in run(variant, seed, goals, args.trials, sheets, seconds, save).items():
+            for goal, got in run(variant, seed, goals, args.trials, sheets, seconds, save, programs).items():
                 had = pooled[goal]
                 pooled[goal] = None if got is None or had is None else (had[0] + got[0], had[1] + got[1])
         rows.append((variant, pooled, seconds))
     threshold = SuccessMeasure().max_mismatch  # the env's measure: the default
+    if programs:
+        print(f"\nThe double triangle's second fold: {programs['double_triangle'].folds[1]}")
     print(f"\nGoal programs from jittered flat starts, 64 px, seeds {seeds}, {args.trials} trials per seed; "
           f"success: mismatch <= {threshold} ({platform.machine()}, {os.cpu_count()} CPUs, {time.time() - start:.0f} s)\n")
     print("| variant | change | " + " | ".join(goals) + " | s/fold (median of trials) | vs first |")

@@ -56,6 +56,7 @@ __all__ = [
     "GOALS",
     "PAPER_GOALS",
     "TEST_TIME_GOALS",
+    "double_triangle",
     "PROGRAM_TOWEL_SIZE",
     "fold_to_action",
     "get_goal",
@@ -148,6 +149,28 @@ def _triangle_in_half(along: float = 0.045, across: float = 0.0225) -> Fold:
     return Fold((fold.pick[0] - across * _D, fold.pick[1] + across * _D), fold.angle, fold.distance)
 
 
+def double_triangle(second_pick_along: float = 0.045, second_pick_across: float = 0.0225) -> FoldProgram:
+    """Goal f), the double triangle, with its second pick ``second_pick_along`` metres in from the
+    triangle's tip along the first crease and ``second_pick_across`` metres across it into the
+    triangle (``_triangle_in_half``); the goal library holds the defaults. ``(EDGE_INSET, 0)`` picks
+    at the tip, the program before 2026-12-17. Every choice has the same crease, so on the analytic
+    env the same result."""
+    along, across = float(second_pick_along), float(second_pick_across)
+    if not (math.isfinite(along) and 0.0 <= along < _HALF_DIAGONAL):
+        raise ValueError(f"second_pick_along must be in [0, {_HALF_DIAGONAL:.3f}) m, got {second_pick_along!r}")
+    if not (math.isfinite(across) and 0.0 <= across <= along * _D):
+        raise ValueError(
+            f"second_pick_across must be in [0, {along * _D:.4f}] m (inside the triangle, {along} m from its tip), "
+            f"got {second_pick_across!r}"
+        )
+    return FoldProgram(
+        "double_triangle", "f) double triangle",
+        (_corner_crease(1, -1, _HALF_DIAGONAL), _triangle_in_half(along, across)),
+        "the triangle, then its top-right half over its bottom-left half: four layers",
+        layers=4,
+    )
+
+
 _PROGRAMS = [
     FoldProgram(
         "small_inward", "a) small inward", (_corner_in(1, -1, EDGE_INSET, 0.065),),
@@ -174,12 +197,7 @@ _PROGRAMS = [
         "right half over the left, then the top over the bottom: a quarter square of four layers",
         layers=4,
     ),
-    FoldProgram(
-        "double_triangle", "f) double triangle",
-        (_corner_crease(1, -1, _HALF_DIAGONAL), _triangle_in_half()),
-        "the triangle, then its top-right half over its bottom-left half: four layers",
-        layers=4,
-    ),
+    double_triangle(),
     FoldProgram(
         "edge_22deg", "g) edge at 22.5 deg", (Fold((0.14, -0.05), math.pi - math.pi / 8, 0.13),),
         "right edge folded 13 cm inward at 157.5 deg, a crease 22.5 deg off the vertical (needs 16 rotation bins)",

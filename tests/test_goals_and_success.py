@@ -9,7 +9,8 @@ from tensordict import TensorDict
 from envs import FoldStatus, ResetMode, SuccessMeasure, make_env, reset_request
 from envs.appearance import locate_flat_towel
 from envs.goals import (
-    GOALS, PAPER_GOALS, TEST_TIME_GOALS, Fold, FoldProgram, GoalProgramFailed, get_goal, make_goal, run_program, save_goal_sheet,
+    EDGE_INSET, GOALS, PAPER_GOALS, TEST_TIME_GOALS, Fold, FoldProgram, GoalProgramFailed, double_triangle, get_goal, make_goal,
+    run_program, save_goal_sheet,
 )
 from foldrl.success_calibration import calibrate_success
 
@@ -206,3 +207,24 @@ def test_programs_are_placed_on_the_towel_where_it_lies():
     with pytest.raises(ValueError, match=r"goal 'triangle'.*reset SOFT.*no flat 0.3 m square towel.*locate=False"):
         run_program(env, "triangle", reset=ResetMode.SOFT)
     assert len(run_program(env, "triangle", reset=ResetMode.SOFT, locate=False).statuses) == 1
+
+
+def test_double_triangle_second_pick_moves_along_its_crease(env):
+    """The double triangle's second pick may sit anywhere inside the triangle's tip: the crease (the
+    bisector of pick and place) stays the triangle's symmetry axis, so the analytic env folds the same
+    goal. The goal library holds the default; a pick outside the triangle is refused by name."""
+    assert double_triangle() == GOALS["double_triangle"]
+    half_diagonal = 0.15 * math.sqrt(2)
+    tip = double_triangle(EDGE_INSET, 0.0).folds[1]  # the program before 2026-12-17: at the tip
+    r = (half_diagonal - EDGE_INSET) / math.sqrt(2)
+    assert tip.pick == pytest.approx((r, r)) and tip.distance == pytest.approx(2 * (half_diagonal - EDGE_INSET))
+    goal = run_program(env, "double_triangle").pixels
+    for along, across in [(EDGE_INSET, 0.0), (0.03, 0.01), (0.06, 0.03)]:
+        fold = double_triangle(along, across).folds[1]
+        mid = np.add(fold.pick, np.multiply(fold.distance / 2, (math.cos(fold.angle), math.sin(fold.angle))))
+        assert mid.sum() == pytest.approx(0.0, abs=1e-12)  # the crease: the line x = -y, across the fold
+        np.testing.assert_array_equal(run_program(env, double_triangle(along, across)).pixels, goal)
+    with pytest.raises(ValueError, match="second_pick_across must be in .* got 0.03"):
+        double_triangle(0.03, 0.03)
+    with pytest.raises(ValueError, match="second_pick_along must be in .* got nan"):
+        double_triangle(float("nan"))
