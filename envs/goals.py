@@ -18,7 +18,7 @@ result, so each goal is also reachable with the training bins (angles in multipl
 distances 6.5 / 13 / 26 cm); a pinched interior point on real cloth leaves the part beyond the pick
 hanging under the gripper instead. One pick is the exception: the double triangle's second fold
 would pick a tip that lies on the first fold's crease, off the fabric mask once folded, so it picks
-4.5 cm in along that crease and 2.25 cm into the triangle (``_triangle_in_half``).
+4.5 cm in along that crease and 2.25 cm into the triangle (``double_triangle``).
 
 Paper goals (Lee et al. 2020, Fig. 3):
 
@@ -131,7 +131,7 @@ def _corner_crease(sx: int, sy: int, crease_from_tip: float) -> Fold:
 _EDGE = 0.15 - EDGE_INSET
 
 
-def _triangle_in_half(along: float = 0.045, across: float = 0.0225) -> Fold:
+def _triangle_in_half(along: float, across: float) -> Fold:
     """The second fold of the double triangle: the triangle's top-right tip over its bottom-left tip,
     the crease its symmetry axis (the other diagonal).
 
@@ -139,12 +139,13 @@ def _triangle_in_half(along: float = 0.045, across: float = 0.0225) -> Fold:
     colour mask leaves out up to 2.3 cm deep (the physical backend at 64 px), so a pick at the tip (as
     ``_corner_crease(1, 1, ...)``) snapped 1.1-2.5 cm to the mask's edge and the fingers held the one
     particle there. The pick lies ``along`` metres in from the tip along the first crease and
-    ``across`` metres into the triangle: beyond the loop in almost every start, and 0.9 cm inside the
-    triangle's other edge. The crease stays the same (the pick moves along the fold direction with
-    the distance, then parallel to the crease). Measured on the physical backend, the double triangle
-    alone on seeds 4-10 (the same 70 jittered starts each): 66/70 with these insets, 48/70 picked at
-    the tip, 56/70 at 3.5 and 2 cm (which still snapped 3-5 mm in 21 trials); on one sequence at 3
-    and 1.5 cm every trial whose pick snapped 5 mm or more missed its goal."""
+    ``across`` metres into the triangle; the crease stays the same (the pick moves along the fold
+    direction with the distance, then parallel to the crease). At 4.5 and 2.25 cm (the default of
+    ``double_triangle``) it lies beyond the loop in almost every start, and 0.9 cm inside the
+    triangle's other edge. Measured on the physical backend, the double triangle alone on seeds
+    4-10 (the same 70 jittered starts each): 66/70 there, 48/70 picked at the tip, 56/70 at 3.5 and
+    2 cm (which still snapped 3-5 mm in 21 trials); on one sequence at 3 and 1.5 cm every trial whose
+    pick snapped 5 mm or more missed its goal."""
     fold = _corner_crease(1, 1, _HALF_DIAGONAL).with_distance(2.0 * (_HALF_DIAGONAL - along))
     return Fold((fold.pick[0] - across * _D, fold.pick[1] + across * _D), fold.angle, fold.distance)
 
