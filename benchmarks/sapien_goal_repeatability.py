@@ -61,9 +61,9 @@ def saved_trials_path(save: Path, variant: str, seed: int, goal: str) -> Path:
 def run(
     variant: str, seed: int, goals: list[str], trials: int, sheets: Path | None, seconds_per_fold: list[float],
     save: Path | None = None, programs: dict[str, FoldProgram] | None = None,
-) -> dict[str, tuple[list[float], list[float]] | None]:
-    """Each goal's trial mismatches and state RMS (m) (None: no goal could be made); appends each trial's
-    seconds per fold (wall time of the whole program from its reset, divided by its folds) to
+) -> dict[str, tuple[list[float], list[float], list[bool]] | None]:
+    """Each goal's trial mismatches, state RMS (m) and the measure's verdicts (None: no goal could be made);
+    appends each trial's seconds per fold (wall time of the whole program from its reset, divided by its folds) to
     ``seconds_per_fold``. ``programs`` runs other programs under some goals' names."""
     _, cloth_kw, env_kw = VARIANTS[variant]
     env = make_env("sapien", resolution=64, seed=seed, cloth=ClothConfig(**cloth_kw), **env_kw)
@@ -79,24 +79,26 @@ def run(
                 continue
             goal_q = env.towel.positions().copy()
             pictures, titles, mismatches, rms, ends, end_qs = [upscale(made.pixels, 128)], ["goal"], [], [], [], []
+            successes = []
             for i in range(trials):
                 t0 = time.perf_counter()
                 result = run_program(env, program, reset=ResetMode.FLAT_JITTERED, goal_pixels=made.pixels)
                 seconds_per_fold.append((time.perf_counter() - t0) / len(result.statuses))
                 mismatches.append(float(result.final["goal_mismatch"]))
+                successes.append(bool(result.final["success"]))
                 end_qs.append(env.towel.positions().copy())
                 rms.append(state_rms(end_qs[-1], goal_q))
                 ends.append(result.pixels)
                 pictures.append(upscale(result.pixels, 128))
                 titles.append(f"{i}: {mismatches[-1]:.3f}")
-            out[goal] = (mismatches, rms)
+            out[goal] = (mismatches, rms, successes)
             print(f"  {variant} seed {seed} {goal}: " + " ".join(f"{m:.3f} ({100 * r:.1f} cm)" for m, r in zip(mismatches, rms)),
                   flush=True)
             if save is not None:
                 save.mkdir(parents=True, exist_ok=True)
                 np.savez_compressed(
                     saved_trials_path(save, variant, seed, goal), goal_pixels=made.pixels, goal_positions=goal_q,
-                    pixels=np.stack(ends), positions=np.stack(end_qs), mismatch=np.array(mismatches),
+                    pixels=np.stack(ends), positions=np.stack(end_qs), mismatch=np.array(mismatches), success=np.array(successes),
                 )
             if sheets is not None:
                 sheets.mkdir(parents=True, exist_ok=True)
@@ -145,23 +147,24 @@ def main(argv=None) -> int:
     start = time.time()
     rows = []
     for variant in variants:
-        pooled, seconds = {g: ([], []) for g in goals}, []
+        pooled, seconds = {g: ([], [], []) for g in goals}, []
         for seed in seeds:
             for goal, got in run(variant, seed, goals, args.trials, sheets, seconds, save, programs).items():
                 had = pooled[goal]
-                pooled[goal] = None if got is None or had is None else (had[0] + got[0], had[1] + got[1])
+                pooled[goal] = None if got is None or had is None else tuple(a + b for a, b in zip(had, got))
         rows.append((variant, pooled, seconds))
-    threshold = SuccessMeasure().max_mismatch  # the env's measure: the default
+    m = SuccessMeasure()  # the env's measure: the default
+    measure = f"mismatch <= {m.max_mismatch} of the goal's area and <= {m.max_mismatch_area_m2 * 1e4:g} cm^2"
     if programs:
         print(f"\nThe double triangle's second fold: {programs['double_triangle'].folds[1]}")
     print(f"\nGoal programs from jittered flat starts, 64 px, seeds {seeds}, {args.trials} trials per seed; "
-          f"success: mismatch <= {threshold} ({platform.machine()}, {os.cpu_count()} CPUs, {time.time() - start:.0f} s)\n")
+          f"success by the env's measure ({measure}) ({platform.machine()}, {os.cpu_count()} CPUs, {time.time() - start:.0f} s)\n")
     print("| variant | change | " + " | ".join(goals) + " | s/fold (median of trials) | vs first |")
     print("|---|---|" + "---|" * (len(goals) + 2))
     first = statistics.median(rows[0][2]) if rows[0][2] else float("nan")
     for variant, pooled, seconds in rows:
         cells = ["no goal (a fold of its program flagged)" if got is None else
-                 f"{sum(m <= threshold for m in got[0])}/{len(got[0])} (worst {max(got[0]):.2f})" for got in pooled.values()]
+                 f"{sum(got[2])}/{len(got[0])} (worst {max(got[0]):.2f})" for got in pooled.values()]
         median = statistics.median(seconds) if seconds else float("nan")
         cells += [f"{median:.2f}", f"{median / first:.2f}x"]
         print(f"| {variant} | {VARIANTS[variant][0]} | " + " | ".join(cells) + " |")
@@ -175,8 +178,8 @@ def main(argv=None) -> int:
             if got is None:
                 cells.append("no goal")
                 continue
-            passed = [r for m, r in zip(*got) if m <= threshold]
-            failed = [r for m, r in zip(*got) if m > threshold]
+            passed = [r for r, ok in zip(got[1], got[2]) if ok]
+            failed = [r for r, ok in zip(got[1], got[2]) if not ok]
             cells.append(f"{100 * max(passed):.1f}" if passed else "none passed")
             cells[-1] += f" / {100 * min(failed):.1f}" if failed else " / none failed"
         print(f"| {variant} | " + " | ".join(cells) + " |")

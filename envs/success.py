@@ -25,13 +25,23 @@ images alike:
    opening): they are the sub-centimetre slivers that any two executions of the same folds differ
    by, and the thin strip along the view's border that a small motion brings in. What remains, as a
    fraction of the goal's fabric area, is the **mismatch**; the state satisfies the goal iff
-   ``mismatch <= max_mismatch``.
+   ``mismatch <= threshold``, where a goal's threshold (:meth:`SuccessMeasure.threshold`) is
+   ``max_mismatch``, but at most ``max_mismatch_area_m2`` of disagreeing area. A fraction alone
+   scales the tolerance with the goal's size: on a goal as large as the flat towel 3% is 26 cm^2,
+   more than the whole of the small inward fold on the physical backend (a corner flap of 6 cm legs;
+   60 jittered flat starts lay 13-27 cm^2 from that goal, median 17, and 59 counted as reaching
+   it). The executions of one program differ by a few blobs at folded edges, whatever the goal's
+   size: the trials that pass lie within 7.3 cm^2 (0.03 of the four-layer goals' ~240 cm^2), and
+   the larger goals' programs repeat at 0.000 on that backend. 10 cm^2 lies between (a ratio of
+   1.37 to 7.3 and 1.34 to 13.4; ``docs/sapien_backend.md``).
 
 ``iou`` is reported besides, unregistered, as the paper's progress measure (its Fig. 4).
 
-The default threshold is calibrated by ``recipes/calibrate_success.py`` (numbers and method in
-``docs/success_calibration.md``): each goal's own fold program, executed from the standard flat
-start, must count as success in >= 95% of trials while the random policy rarely does.
+The default thresholds are calibrated by ``recipes/calibrate_success.py`` (method in
+:mod:`foldrl.success_calibration`, numbers per backend and resolution in
+``docs/success_calibration_<backend>_<px>px.md``): each goal's own fold program, executed from the
+standard flat start, must count as success in >= 95% of trials, while the start, the other goals'
+programs and the random policy rarely do.
 """
 
 from __future__ import annotations
@@ -77,6 +87,7 @@ class GoalTemplate:
     mask: np.ndarray  # at the camera's resolution
     work_mask: np.ndarray  # at the working grid
     work_value: np.ndarray
+    area_m2: float  # the goal's fabric area as the camera sees it
 
     @property
     def empty(self) -> bool:
@@ -95,6 +106,7 @@ class GoalScore:
 @dataclass(frozen=True)
 class SuccessMeasure:
     max_mismatch: float = 0.03
+    max_mismatch_area_m2: float = 0.001  # 10 cm^2: binds on goals over 333 cm^2 (of the flat towel's 900)
     shade_tolerance: float = 0.12
     shade_blur_m: float = 0.008
     ignore_thinner_than_m: float = 0.012
@@ -106,7 +118,8 @@ class SuccessMeasure:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.working_pixel_m) and self.working_pixel_m > 0):
             raise ValueError(f"SuccessMeasure.working_pixel_m must be a positive number, got {self.working_pixel_m!r}")
-        for name in ("max_mismatch", "shade_tolerance", "shade_blur_m", "ignore_thinner_than_m", "max_shift_m"):
+        for name in ("max_mismatch", "max_mismatch_area_m2", "shade_tolerance", "shade_blur_m", "ignore_thinner_than_m",
+                     "max_shift_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"SuccessMeasure.{name} must be a finite number >= 0, got {value!r}")
@@ -134,7 +147,16 @@ class SuccessMeasure:
             goal_mask = fabric_mask(goal_pixels)
         goal_mask = np.asarray(goal_mask, bool)
         work_mask, work_value = self._to_working(goal_pixels, goal_mask, camera)
-        return GoalTemplate(pixels=goal_pixels, mask=goal_mask, work_mask=work_mask > 0.5, work_value=work_value)
+        work_mask = work_mask > 0.5
+        area = float(work_mask.sum()) * self.working_pixel_m**2
+        return GoalTemplate(pixels=goal_pixels, mask=goal_mask, work_mask=work_mask, work_value=work_value, area_m2=area)
+
+    def threshold(self, goal: GoalTemplate) -> float:
+        """The largest mismatch (a fraction of the goal's fabric area) that satisfies ``goal``:
+        ``max_mismatch``, or less on a goal larger than ``max_mismatch_area_m2 / max_mismatch``."""
+        if goal.area_m2 <= 0:
+            return self.max_mismatch
+        return min(self.max_mismatch, self.max_mismatch_area_m2 / goal.area_m2)
 
     # -- scoring ----------------------------------------------------------------------------------
     def _kernel(self) -> np.ndarray:
@@ -197,5 +219,5 @@ class SuccessMeasure:
         differ = cv2.morphologyEx(differ.astype(np.uint8), cv2.MORPH_OPEN, self._kernel()).astype(bool)
         mismatch = float(differ.sum() / goal.work_mask.sum())
         return GoalScore(
-            success=mismatch <= self.max_mismatch, iou=iou, mismatch=mismatch, rotation_deg=angle, shift_px=shift
+            success=mismatch <= self.threshold(goal), iou=iou, mismatch=mismatch, rotation_deg=angle, shift_px=shift
         )

@@ -13,10 +13,13 @@ flat start:
 * ``random``: the random data-collection policy, ``trials`` episodes of up to ``random_folds`` folds:
   how often it succeeds (must be rare) and the smallest mismatch it reaches.
 
-The recommended threshold lies midway between the worst per-goal 95th percentile of the program
-mismatch and the smallest mismatch of anything that is not the goal (the start state, another
-goal's program), rounded to 0.005: equal margins on both sides. The report says whether the two
-ranges separate at all.
+Each goal is judged against its own threshold (``SuccessMeasure.threshold``: ``max_mismatch`` of
+the goal's fabric area, at most ``max_mismatch_area_m2``), so the report gives each goal's area and
+threshold and names every goal whose ranges overlap it. The recommended ``max_mismatch`` lies
+midway between the worst per-goal 95th percentile of the program mismatch and the smallest mismatch
+of anything that is not the goal (the start state, another goal's program), rounded to 0.005: equal
+margins on both sides; the recommended ``max_mismatch_area_m2`` the same in disagreeing area
+(mismatch x goal area), rounded to 0.5 cm^2. The report says whether the two ranges separate at all.
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ class GoalCalibration:
     random_successes: int
     random_min: float
     random_trials: int = 0
+    goal_area_m2: float = math.nan  # the goal's fabric area as the camera sees it
+    threshold: float = math.nan  # the largest mismatch that satisfies this goal
 
     @property
     def trials(self) -> int:
@@ -52,6 +57,16 @@ class GoalCalibration:
     @property
     def program_p95(self) -> float:
         return float(np.percentile(self.program_mismatch, 95))
+
+    @property
+    def non_goal_min(self) -> float:
+        """The smallest mismatch of anything that is not this goal (its start, another goal's program)."""
+        return min(self.start_mismatch, self.other_goals_min)
+
+    @property
+    def separates(self) -> bool:
+        """The program's p95 meets this goal's threshold and nothing else does."""
+        return self.program_p95 <= self.threshold < self.non_goal_min
 
 
 @dataclass
@@ -75,7 +90,20 @@ class CalibrationReport:
     @property
     def separation(self) -> float:
         """Smallest mismatch of anything that is not the goal (start state or another goal's program)."""
-        return min(min(g.start_mismatch, g.other_goals_min) for g in self.goals)
+        return min(g.non_goal_min for g in self.goals)
+
+    @property
+    def worst_program_p95_area_m2(self) -> float:
+        return max(g.program_p95 * g.goal_area_m2 for g in self.goals)
+
+    @property
+    def separation_area_m2(self) -> float:
+        """Smallest disagreeing area of anything that is not the goal."""
+        return min(g.non_goal_min * g.goal_area_m2 for g in self.goals)
+
+    @property
+    def recommended_area_m2(self) -> float:
+        return round((self.worst_program_p95_area_m2 + self.separation_area_m2) / 2 / 0.5e-4) * 0.5e-4
 
     def markdown(self) -> str:
         m = self.measure
@@ -83,26 +111,34 @@ class CalibrationReport:
             f"Backend `{self.backend}` at {self.resolution} px; {self.trials} trials per goal from "
             f"`FLAT_JITTERED` (rotation +-{self.jitter['deg']} deg, offset +-{self.jitter['m'] * 1000:.0f} mm); "
             f"random policy: up to {self.random_folds} folds per episode. Measure: max_mismatch "
-            f"{m['max_mismatch']}, shade_tolerance {m['shade_tolerance']}, shade_blur_m {m['shade_blur_m']}, "
-            f"ignore_thinner_than_m {m['ignore_thinner_than_m']}.",
+            f"{m['max_mismatch']}, max_mismatch_area_m2 {m['max_mismatch_area_m2']}, shade_tolerance "
+            f"{m['shade_tolerance']}, shade_blur_m {m['shade_blur_m']}, ignore_thinner_than_m {m['ignore_thinner_than_m']}.",
             "",
-            "| goal | program successes | program mismatch p50 / p95 / max | start mismatch | other goals (min) "
-            "| random successes | random (min) |",
-            "|---|---|---|---|---|---|---|",
+            "| goal | goal area (cm^2) | threshold | program successes | program mismatch p50 / p95 / max | start mismatch "
+            "| other goals (min) | random successes | random (min) |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for g in self.goals:
             pm = g.program_mismatch
             lines.append(
-                f"| {g.goal} | {g.program_successes}/{g.trials} | {np.median(pm):.3f} / {g.program_p95:.3f} / "
+                f"| {g.goal} | {g.goal_area_m2 * 1e4:.0f} | {g.threshold:.3f} | {g.program_successes}/{g.trials} | {np.median(pm):.3f} / {g.program_p95:.3f} / "
                 f"{max(pm):.3f} | {g.start_mismatch:.3f} | {g.other_goals_min:.3f} | "
                 + (f"{g.random_successes}/{g.random_trials} | {g.random_min:.3f} |" if g.random_trials else "not run | - |")
             )
         ok = "separate" if self.worst_program_p95 < self.separation else "do NOT separate"
+        ok_area = "separate" if self.worst_program_p95_area_m2 < self.separation_area_m2 else "do NOT separate"
+        overlap = [g.goal for g in self.goals if not g.separates]
         lines += [
             "",
             f"Worst program p95 {self.worst_program_p95:.3f}; smallest non-goal mismatch {self.separation:.3f}: the "
             f"ranges {ok}. Recommended max_mismatch (midway): {self.recommended_threshold:.3f}; in use: "
             f"{m['max_mismatch']}.",
+            f"In disagreeing area: worst program p95 {self.worst_program_p95_area_m2 * 1e4:.1f} cm^2; smallest non-goal "
+            f"{self.separation_area_m2 * 1e4:.1f} cm^2: the ranges {ok_area}. Recommended max_mismatch_area_m2 (midway): "
+            f"{self.recommended_area_m2:.5f}; in use: {m['max_mismatch_area_m2']}.",
+            "With each goal's threshold in use: "
+            + (f"the program's p95 over it, or the start or another goal's program within it, on {', '.join(overlap)}."
+               if overlap else "every goal's program p95 within it, its start and the other goals' programs over it."),
         ]
         return "\n".join(lines)
 
@@ -110,6 +146,8 @@ class CalibrationReport:
         d = asdict(self)
         d["recommended_threshold"] = self.recommended_threshold
         d["separation"] = self.separation
+        d["recommended_area_m2"] = self.recommended_area_m2
+        d["separation_area_m2"] = self.separation_area_m2
         return d
 
 
@@ -148,6 +186,7 @@ def calibrate_success(
             successes += bool(final["success"])
             bar.update()
         start = float(env.reset(reset_request(ResetMode.FLAT_JITTERED, goal))["goal_mismatch"])
+        template = env.goal  # the goal as the env's measure prepared it
         others = []
         for other in names:
             if other != name:
@@ -171,6 +210,8 @@ def calibrate_success(
                 random_successes=random_successes,
                 random_min=random_min,
                 random_trials=random_trials,
+                goal_area_m2=template.area_m2,
+                threshold=env.success_measure.threshold(template),
             )
         )
     bar.close()

@@ -69,14 +69,17 @@ def test_success_measure_calibration_on_the_analytic_env():
     env = make_env("ideal", resolution=RES, seed=0)
     report = calibrate_success(env, trials=20, random_folds=5, progress=False)
     print("\n" + report.markdown())
-    threshold = env.success_measure.max_mismatch
+    measure = env.success_measure
     for g in report.goals:
         assert g.program_successes >= 19, (g.goal, g.program_mismatch)
-        assert g.start_mismatch > threshold, g.goal  # an untouched towel is not the goal
-        assert g.other_goals_min > threshold, g.goal  # goals are told apart
+        assert g.threshold == min(measure.max_mismatch, measure.max_mismatch_area_m2 / g.goal_area_m2), g
+        assert g.start_mismatch > g.threshold, g.goal  # an untouched towel is not the goal
+        assert g.other_goals_min > g.threshold, g.goal  # goals are told apart
+        assert g.separates, g
     random_rate = sum(g.random_successes for g in report.goals) / (len(report.goals) * report.trials)
     assert random_rate <= 0.10
-    assert report.worst_program_p95 < threshold < report.separation
+    assert report.worst_program_p95 < measure.max_mismatch < report.separation
+    assert report.worst_program_p95_area_m2 < measure.max_mismatch_area_m2 < report.separation_area_m2
 
 
 def test_registration_absorbs_small_rigid_offsets_only(env):
@@ -101,9 +104,43 @@ def test_registration_absorbs_small_rigid_offsets_only(env):
     assert not measure.score(flat["pixels"].numpy(), flat["fabric_mask"].numpy(), template, env.camera).success
 
 
+def test_a_large_goal_tolerates_a_disagreeing_area_not_a_fraction_of_itself(env):
+    """On a goal the size of the flat towel, 3% is 27 cm^2: a missing corner of 16 cm^2 (the physical small
+    inward fold's flap) stays under it, and must still count as a different state. A corner of 6 cm^2 is
+    within the executions' spread and passes; on a quarter-size goal the fraction decides."""
+    measure = env.success_measure
+    flat = env.reset(reset_request(ResetMode.FLAT))
+    goal = flat["pixels"].numpy()
+    template = measure.prepare(goal, None, env.camera)
+    assert 0.085 < template.area_m2 < 0.1  # the 30 cm towel, to the pixel edges at 64 px
+    assert measure.threshold(template) == pytest.approx(measure.max_mismatch_area_m2 / template.area_m2)
+    assert measure.threshold(template) < measure.max_mismatch
+    px = env.camera.pixel_size
+    rows, cols = np.nonzero(flat["fabric_mask"].numpy())
+    r, c = np.mgrid[: goal.shape[0], : goal.shape[1]]
+    from_corner = (rows.max() - r) + (cols.max() - c)  # pixels: L1 distance from the bottom-right corner
+
+    def without_corner(legs_m):
+        img = goal.copy()
+        img[from_corner < legs_m / px] = goal[0, 0]  # table colour
+        return img, env.fabric_colour.mask(img)
+
+    img, mask = without_corner(0.057)  # legs 5.7 cm: 16 cm^2
+    score = measure.score(img, mask, template, env.camera)
+    assert score.mismatch < measure.max_mismatch  # under the fraction: only the area tells it apart
+    assert score.mismatch * template.area_m2 > measure.max_mismatch_area_m2 and not score.success, score
+    img, mask = without_corner(0.035)  # legs 3.5 cm: 6 cm^2
+    score = measure.score(img, mask, template, env.camera)
+    assert score.mismatch > 0 and score.success, score
+    quarter = measure.prepare(run_program(env, "double_straight").pixels, None, env.camera)
+    assert quarter.area_m2 < 0.3 * template.area_m2 and measure.threshold(quarter) == measure.max_mismatch
+
+
 def test_success_measure_rejects_bad_settings():
     with pytest.raises(ValueError, match="max_mismatch"):
         SuccessMeasure(max_mismatch=-0.1)
+    with pytest.raises(ValueError, match="max_mismatch_area_m2"):
+        SuccessMeasure(max_mismatch_area_m2=float("nan"))
     with pytest.raises(ValueError, match="rotation_step_deg"):
         SuccessMeasure(rotation_step_deg=0)
 

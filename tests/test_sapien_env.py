@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
 from envs.appearance import locate_flat_towel
-from envs.goals import fold_to_action, get_goal, run_program
+from envs.goals import fold_to_action, get_goal, make_goal, run_program
 from envs.newton_cloth import ClothConfig, NewtonTowel
 
 from conftest import RES, rigid_pose
@@ -261,6 +261,18 @@ def test_the_fingers_pinch_the_layers_under_them_not_only_a_raised_particle_besi
         assert held == set(near[right[near]].tolist())
     finally:
         towel.release()
+
+
+def test_the_small_inward_goal_is_told_apart_from_the_flat_start(sim):
+    """The robot's small inward fold leaves a corner flap of ~6 cm legs: under 3% of the towel's image, so
+    the flat start passed as that goal while the threshold was a fraction of the goal alone (0.018-0.027).
+    Now the disagreeing area counts too: the start is no goal, the program run again from it is."""
+    goal = make_goal(sim, "small_inward")
+    start = sim.reset(reset_request(ResetMode.FLAT_JITTERED, goal.pixels))
+    assert sim.goal.area_m2 * float(start["goal_mismatch"]) > sim.success_measure.max_mismatch_area_m2
+    assert not start["success"].item()
+    again = run_program(sim, "small_inward", reset=ResetMode.FLAT_JITTERED, goal_pixels=goal.pixels)
+    assert again.final["success"].item(), float(again.final["goal_mismatch"])
 
 
 def test_non_finite_cloth_is_flagged_and_the_env_recovers(sim):
