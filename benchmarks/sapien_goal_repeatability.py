@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--save", default="", help="folder for every goal's and trial's images and particles (none if empty)")
     ap.add_argument("--double_triangle_pick", default="", metavar="ALONG,ACROSS",
                     help="the double triangle's second pick, metres in from the triangle's tip along the first crease "
-                         "and across it (default: the program's, 0.045,0.0225; 0.014,0 picks at the tip, as before 2026-12-17)")
+                         "and across it (default: the program's, 0.045,0.03; 0.014,0 picks at the tip, as before 2026-12-17)")
     args = ap.parse_args(argv)
     variants = [v for v in args.variants.split(",") if v]
     goals = list(PAPER_GOALS) if args.goals == "paper" else [g for g in args.goals.split(",") if g]

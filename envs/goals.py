@@ -18,7 +18,7 @@ result, so each goal is also reachable with the training bins (angles in multipl
 distances 6.5 / 13 / 26 cm); a pinched interior point on real cloth leaves the part beyond the pick
 hanging under the gripper instead. One pick is the exception: the double triangle's second fold
 would pick a tip that lies on the first fold's crease, off the fabric mask once folded, so it picks
-4.5 cm in along that crease and 2.25 cm into the triangle (``double_triangle``).
+4.5 cm in along that crease and 3 cm into the triangle (``double_triangle``).
 
 Paper goals (Lee et al. 2020, Fig. 3):
 
@@ -140,17 +140,18 @@ def _triangle_in_half(along: float, across: float) -> Fold:
     ``_corner_crease(1, 1, ...)``) snapped 1.1-2.5 cm to the mask's edge and the fingers held the one
     particle there. The pick lies ``along`` metres in from the tip along the first crease and
     ``across`` metres into the triangle; the crease stays the same (the pick moves along the fold
-    direction with the distance, then parallel to the crease). At 4.5 and 2.25 cm (the default of
-    ``double_triangle``) it lies beyond the loop in almost every start, and 0.9 cm inside the
-    triangle's other edge. Measured on the physical backend, the double triangle alone on seeds
-    4-10 (the same 70 jittered starts each): 66/70 there, 48/70 picked at the tip, 56/70 at 3.5 and
-    2 cm (which still snapped 3-5 mm in 21 trials); on one sequence at 3 and 1.5 cm every trial whose
-    pick snapped 5 mm or more missed its goal."""
+    direction with the distance, then parallel to the crease). At 4.5 and 3 cm (the default of
+    ``double_triangle``) it lies beyond the loop, on the two layers lying flat, 1.1 cm inside the
+    triangle's other edge, so the fingers pinch both layers' edge. Measured on the physical backend,
+    the double triangle alone on seeds 4-11 (the same 80 jittered starts each): 78/80 there, most
+    trials within 0.1-0.2 cm RMS of the goal's particles; 75/80 at 4.5 and 2.25 cm, where the pick
+    met the loop's flank 0.8-2.2 cm above the table, 54/80 picked at the tip; on one sequence at 3
+    and 1.5 cm every trial whose pick snapped 5 mm or more missed its goal."""
     fold = _corner_crease(1, 1, _HALF_DIAGONAL).with_distance(2.0 * (_HALF_DIAGONAL - along))
     return Fold((fold.pick[0] - across * _D, fold.pick[1] + across * _D), fold.angle, fold.distance)
 
 
-def double_triangle(second_pick_along: float = 0.045, second_pick_across: float = 0.0225) -> FoldProgram:
+def double_triangle(second_pick_along: float = 0.045, second_pick_across: float = 0.03) -> FoldProgram:
     """Goal f), the double triangle, with its second pick ``second_pick_along`` metres in from the
     triangle's tip along the first crease and ``second_pick_across`` metres across it into the
     triangle (``_triangle_in_half``); the goal library holds the defaults. ``(EDGE_INSET, 0)`` picks

@@ -103,7 +103,7 @@ def test_a_two_layer_flap_follows_the_fingers_without_stretching(sim):
     """The double triangle's second fold carries a two-layer flap 33 cm, pinched near its tip. With
     3.33 ms substeps and 4 VBD iterations (the defaults before 2026-12-15) the edges there stretched to
     1.84x behind the fingers and the flap sprang back short after the release; the default 1.67 ms x 3
-    keeps them within 1.2x (measured 1.19-1.20 with the pick at the tip, 1.15 with today's pick). A new
+    keeps them within 1.2x (measured 1.19-1.20 with the pick at the tip, 1.14 with today's pick). A new
     grasp starts the peak afresh.
     Both picks lie on the fabric: the second one, picked on the first fold's crease before 2026-12-17,
     snapped 1.1-2.5 cm."""
