@@ -146,7 +146,10 @@ def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):
     assert len(ds) == size
     hashes = _row_hashes(ds)
     assert hashes[:n_killed] == kept  # every transition committed before the kill is still there, unchanged
-    assert len(set(hashes)) == size  # and none is duplicated
+    # and none is duplicated. Folds made while the towel lies out of view are alike to the byte (an
+    # empty picture, the policy's fallback pick at the centre, NO_OP; seen once: two such pairs in 600)
+    shown = [h for h, m in zip(hashes, ds.storage[:size]["fabric_mask"].flatten(1).any(1).tolist()) if m]
+    assert len(shown) > 0.9 * size and len(set(shown)) == len(shown)
     sessions = ds.metadata["sessions"]
     assert len(sessions) == 2 and sessions[1]["transitions_before"] == n_killed
     assert sum(ds.metadata["counters"].values()) == size
