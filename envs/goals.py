@@ -142,8 +142,8 @@ def _triangle_in_half(along: float, across: float) -> Fold:
     ``across`` metres into the triangle; the crease stays the same (the pick moves along the fold
     direction with the distance, then parallel to the crease). At 4.5 and 3 cm (the default of
     ``double_triangle``) it lies beyond the loop, where the two layers lie flat (its surface point
-    4-7 mm above the table in 9 of 10 starts), 1.1 cm inside the triangle's other edge. Measured on the physical backend,
-    the double triangle alone on seeds 4-11 (the same 80 jittered starts each): 78/80 there, most
+    4-7 mm above the table in 9 of 10 starts), 1.1 cm inside the triangle's other edge. Measured on
+    the physical backend, the double triangle alone on seeds 4-11 (the same 80 jittered starts each): 78/80 there, most
     trials within 0.1-0.2 cm RMS of the goal's particles; 75/80 at 4.5 and 2.25 cm, where the pick
     met the loop's flank 0.8-2.2 cm above the table, 54/80 picked at the tip; on one sequence at 3
     and 1.5 cm every trial whose pick snapped 5 mm or more missed its goal."""

@@ -265,7 +265,8 @@ def test_the_fingers_pinch_the_layers_under_them_not_only_a_raised_particle_besi
 
 def test_the_small_inward_goal_is_told_apart_from_the_flat_start(sim):
     """The robot's small inward fold leaves a corner flap of ~6 cm legs: under 3% of the towel's image, so
-    the flat start passed as that goal while the threshold was a fraction of the goal alone (0.018-0.027).
+    the flat start passed as that goal while the threshold was a fraction of the goal alone (60 jittered
+    starts: 0.015-0.031, 59 of them passed).
     Now the disagreeing area counts too: the start is no goal, the program run again from it is."""
     goal = make_goal(sim, "small_inward")
     start = sim.reset(reset_request(ResetMode.FLAT_JITTERED, goal.pixels))
