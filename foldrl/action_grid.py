@@ -57,7 +57,7 @@ TEST_GRID = ActionGrid(rotations=16, scales=(2.0, 1.5, 1.0, 2.0 / 3.0, 0.5))
 #
 # The transformed image of bin (i, j) is the original rotated by -angle_i about its centre (so the
 # fold direction angle_i points to the right, +col) and scaled by beta_j, on a square canvas of
-# ceil(sqrt(2) * beta_j * R) pixels (R: the original resolution; the diagonal, so no corner is lost). A unit fold to the right at transformed
+# ceil(sqrt(2) * beta_j * R) pixels rounded up to a multiple of 8 (R: the original resolution; the diagonal, so no corner is lost). A unit fold to the right at transformed
 # pixel (r', c') is the physical fold picked at from_transformed(r', c'), angle angle_i, distance
 # unit / beta_j. Pixel coordinates name pixel centres (envs.camera); transformed pixels are
 # integers on the canvas, original picks are fractional.
@@ -82,8 +82,10 @@ class GridGeometry:
     # ---- sizes
     def canvas(self, j: int) -> int:
         """Side of the canvas of scale ``j``: the scaled image's diagonal, so that every original pixel
-        lands inside the canvas at every rotation (corners included; as Zeng et al. pad before rotating)."""
-        return max(8, int(math.ceil(self.beta(j) * self.resolution * math.sqrt(2))))
+        lands inside the canvas at every rotation (corners included; as Zeng et al. pad before rotating),
+        rounded up to a multiple of 8, the network's stride, so that its heatmaps align with the canvas
+        pixel for pixel (:class:`~foldrl.models.FCNLayers`)."""
+        return 8 * math.ceil(self.beta(j) * self.resolution * math.sqrt(2) / 8)
 
     def beta(self, j: int) -> float:
         return float(self.grid.scales[j]) if self.scaled else 1.0

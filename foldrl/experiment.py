@@ -119,7 +119,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
                                        "out": str(out / "train")})
             result = train(train_cfg, run=run)
             steps = result.steps
-            q = load_q(out / "train" / "checkpoint.pt", fast=cfg.train.fast)
+            q = load_q(out / "train" / "checkpoint.pt", compute=cfg.train.compute)
             if test_grid.as_dict() != train_grid.as_dict():
                 q = q.with_grid(test_grid)  # the no-scale ablation refuses distances it was not trained on
             policies = {cfg.method: lambda goal: GreedyFoldPolicy(q)}

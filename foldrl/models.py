@@ -3,7 +3,12 @@
 Encoder: 4 convolutions of 32 filters 5x5, strides 2, 2, 2, 1 (ReLU). Decoder: 2 convolutions of
 32 filters 3x3 interleaved with x2 bilinear upsampling, a third upsampling, then a 1x1 projection to
 ``out_channels`` heatmaps (the paper does not name its output layer; a 1x1 projection is the
-minimal one), resized to the exact input size (inputs need not be multiples of 8).
+minimal one). The strides make the output exactly as large as an input whose sides are multiples
+of 8, and heatmap pixel k then reads the features of input pixel k. Other inputs are padded at the
+bottom and right (edge pixels repeated) to the next multiple of 8 and the heatmaps cropped back:
+resizing them instead would stretch each map against the image by up to 8/S, a position-dependent
+offset that convolutions cannot learn. :class:`~foldrl.action_grid.GridGeometry` makes every canvas
+a multiple of 8, so no padding happens there.
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
 
 ``FoldFCN`` is a ``tensordict.nn.TensorDictModule`` around the convolutions (:class:`FCNLayers`): it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
@@ -46,15 +51,17 @@ class FCNLayers(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or x.shape[1] != self.in_channels:
             raise ValueError(f"q_input must be [B, {self.in_channels}, H, W], got {tuple(x.shape)}")
-        size = x.shape[-2:]
+        h, w = x.shape[-2:]
+        pad_h, pad_w = -h % 8, -w % 8
+        if pad_h or pad_w:
+            x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
         for conv in self.encoder:
             x = F.relu(conv(x))
         for conv in self.decoder:
             x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
             x = F.relu(conv(x))
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
-        x = self.head(x)
-        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+        return self.head(x)[..., :h, :w]
 
 
 class FoldFCN(TensorDictModule):

@@ -6,7 +6,8 @@ For a batch of (relabelled) transitions:
   (:meth:`GridGeometry.bins_of`); transitions whose pick falls off that canvas are left out;
 * the target is ``y = r + gamma * Q_target(s', argmax_a' Q(s', a'))`` (double DQN: the online
   network picks over all rotations x scales x fabric pixels of ``s'``, the target network scores it),
-  with no bootstrap where the relabelled goal is reached (``terminated``);
+  with no bootstrap where the relabelled goal is reached (``terminated``: the greedy argmax is
+  computed only for the other samples);
 * Huber loss, ``gamma = 0.5`` (the paper). The target network's parameters are TorchRL's
   ``target_value_network_params``, kept by a ``HardUpdate``/``SoftUpdate`` updater.
 """
@@ -55,6 +56,22 @@ class FoldDQNLoss(LossModule):
         with self.online() as q:
             return copy.deepcopy(q)
 
+    def next_values(self, next_td: TensorDictBase, x_next: torch.Tensor, bootstrap: torch.Tensor) -> torch.Tensor:
+        """``Q_target(s', argmax_a' Q_online(s', a'))`` for the samples where ``bootstrap`` is True, 0
+        elsewhere and where ``s'`` shows no fabric. The greedy argmax over every bin (the bulk of a
+        step) runs only on the bootstrapped samples: a terminal sample's target needs none."""
+        q = self.value_network
+        q_next = torch.zeros(bootstrap.shape[0], dtype=torch.float32, device=x_next.device)
+        idx = bootstrap.nonzero().reshape(-1)
+        if len(idx) == 0:
+            return q_next
+        with self.value_network_params.data.to_module(q, preserve_module_state=False):
+            best, _ = q.greedy(next_td[idx])
+        with self.target_value_network_params.to_module(q, preserve_module_state=False):
+            values = q.values_at(x_next[idx], best.rot, best.scale, best.row, best.col)
+        q_next[idx] = torch.where(torch.isinf(best.value), torch.zeros_like(values), values)  # no fabric in s'
+        return q_next
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         q = self.value_network
         x = observation_input(tensordict["pixels"], tensordict["goal_pixels"])
@@ -63,14 +80,10 @@ class FoldDQNLoss(LossModule):
         with self.value_network_params.to_module(q, preserve_module_state=False):
             q_sa = q.values_at(x, rot, scale, row, col)
         with torch.no_grad():
-            with self.value_network_params.data.to_module(q, preserve_module_state=False):
-                best, _ = q.greedy(tensordict["next"])
-            with self.target_value_network_params.to_module(q, preserve_module_state=False):
-                q_next = q.values_at(x_next, best.rot, best.scale, best.row, best.col)
-            q_next = torch.where(torch.isinf(best.value), torch.zeros_like(q_next), q_next)  # no fabric in s'
             reward = tensordict["next", "reward"].reshape(-1).float()
-            terminal = tensordict["next", "terminated"].reshape(-1).float()
-            target = reward + self.gamma * (1.0 - terminal) * q_next
+            terminal = tensordict["next", "terminated"].reshape(-1)
+            q_next = self.next_values(tensordict["next"], x_next, ~terminal)
+            target = reward + self.gamma * q_next
         if not inside.any():
             loss = q_sa.sum() * 0.0
         else:

@@ -133,7 +133,7 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
 
     def train_method(name: str, folder: str):
         train_cfg = TrainConfig(**{**config_to_dict(cfg.train), "method": name, "dataset": str(data.path), "out": str(out / folder)})
-        return train(train_cfg), load_q(out / folder / "checkpoint.pt", fast=cfg.train.fast)
+        return train(train_cfg), load_q(out / folder / "checkpoint.pt", compute=cfg.train.compute)
 
     trained, q = train_method(method, "train")
 

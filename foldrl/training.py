@@ -27,6 +27,7 @@ from torchrl.objectives import HardUpdate
 from tqdm.auto import tqdm
 
 from foldrl.action_grid import ActionGrid
+from foldrl.compute import ComputePath, choose_compute
 from foldrl.config import config_to_dict
 from foldrl.dataset import FoldDataset
 from foldrl.models import FoldFCN, upgrade_state_dict
@@ -56,7 +57,7 @@ class TrainConfig:
     augment_shift_m: float = 0.005
     checkpoint_every: int = 500
     seed: int = 0
-    fast: bool = True  # channels_last + bf16 autocast on the CPU
+    compute: str = "auto"  # fp32, bf16 (channels_last + bf16 autocast) or auto: the faster on this machine
     threads: int = 0  # torch threads (0: leave as is)
     progress: bool = True
     wandb_project: str = "foldrl"
@@ -78,10 +79,12 @@ def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -
     return PixelQ(FoldFCN(out_channels=1 if scaled else len(grid.scales)), grid, resolution, scaled=scaled, fast=fast)
 
 
-def load_q(checkpoint: str | Path, fast: bool = True) -> PixelQ:
-    """The trained online Q of a checkpoint (its grid and resolution are stored with it)."""
+def load_q(checkpoint: str | Path, compute: str = "auto") -> PixelQ:
+    """The trained online Q of a checkpoint (its grid and resolution are stored with it), run on the
+    compute path ``compute`` (:func:`~foldrl.compute.choose_compute`)."""
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     meta = state["meta"]
+    fast = choose_compute(compute).fast
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
     q.load_state_dict(upgrade_state_dict(state["q"]))
     return q
@@ -115,8 +118,13 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
 
+    resumed = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
+    if resumed is not None and cfg.compute == "auto" and resumed["meta"].get("compute") in ("fp32", "bf16"):
+        compute = ComputePath(resumed["meta"]["compute"], "kept from the checkpoint being resumed")
+    else:
+        compute = choose_compute(cfg.compute)
     torch.manual_seed(cfg.seed)
-    q = build_q(cfg.method, grid, resolution, fast=cfg.fast)
+    q = build_q(cfg.method, grid, resolution, fast=compute.fast)
     loss_module = FoldDQNLoss(q, gamma=cfg.gamma)
     updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
     optimiser = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
@@ -126,11 +134,11 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
     buffer.append_transform(her)
     buffer.append_transform(augment)
     meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "dataset": str(cfg.dataset),
-            "dataset_settings": settings, "config": config_to_dict(cfg)}
+            "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name}
 
     step, recent, stopped_early = 0, deque(maxlen=cfg.early_stop_window), False
-    if ckpt_path.exists():
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    if resumed is not None:
+        state = resumed
         if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
             raise ValueError(f"{ckpt_path} belongs to another method or dataset; use another --out")
         loss_module.load_state_dict(upgrade_state_dict(state["loss_module"]))

@@ -106,6 +106,16 @@ def test_unwarp_inverts_warp_where_covered():
 
 def test_noscale_geometry_rotates_without_scaling():
     geo = GridGeometry(ActionGrid(), 64, scaled=False)
-    assert geo.canvas_sizes == [91, 91, 91]
+    assert geo.canvas_sizes == [96, 96, 96]  # the diagonal, 91 px, rounded up to the network's stride
     rt, ct = geo.to_transformed(torch.tensor([10.0]), torch.tensor([20.0]), torch.tensor([0]), torch.tensor([2]))
-    assert (float(rt), float(ct)) == pytest.approx((10.0 + 13.5, 20.0 + 13.5))  # same scale, centred on the larger canvas
+    assert (float(rt), float(ct)) == pytest.approx((10.0 + 16.0, 20.0 + 16.0))  # same scale, centred on the larger canvas
+
+
+@pytest.mark.parametrize("res", [32, 64, 100, 200])
+@pytest.mark.parametrize("grid", [TRAIN_GRID, TEST_GRID])
+def test_every_canvas_is_a_multiple_of_8_that_holds_the_diagonal(grid, res):
+    for scaled in (True, False):
+        geo = GridGeometry(grid, res, scaled=scaled)
+        for j, size in enumerate(geo.canvas_sizes):
+            diagonal = geo.beta(j) * res * math.sqrt(2)
+            assert size % 8 == 0 and diagonal <= size < diagonal + 8, (scaled, j, size)

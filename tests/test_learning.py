@@ -12,7 +12,7 @@ from foldrl.config import parse_config
 from foldrl.dataset import FoldDataset
 from foldrl.models import FoldFCN
 from foldrl.objectives import FoldDQNLoss
-from foldrl.qfunction import PixelQ
+from foldrl.qfunction import PixelQ, observation_input
 from foldrl.relabel import HindsightGoals, RandomRigidShift
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
 from foldrl.training import TrainConfig, load_q, train
@@ -42,6 +42,79 @@ def test_hindsight_goals_follow_the_paper_rule(dataset):
     assert torch.equal(batch["goal_pixels"], batch["next", "goal_pixels"])
     # random goals are dataset observations, and most are not the next observation
     assert (reward[~chose_next] == 0).float().mean() > 0.9
+    observations = dataset.storage[torch.arange(len(dataset.storage))]["pixels"].flatten(1)
+    for goal in batch["goal_pixels"][~chose_next][:200].flatten(1):
+        assert (observations == goal).all(dim=1).any()
+
+
+def _expected_next_value(online: PixelQ, target: PixelQ, next_td) -> torch.Tensor:
+    """``Q_target(s', argmax Q_online(s'))`` per sample, by a plain loop over every bin and fabric
+    pixel (0 where s' shows no fabric): the reference the loss is checked against."""
+    x = observation_input(next_td["pixels"], next_td["goal_pixels"])
+    with online.evaluating():
+        maps, valid = online.all_maps(x, next_td["fabric_mask"])
+    with target.evaluating():
+        target_maps, _ = target.all_maps(x, next_td["fabric_mask"])
+    values = []
+    for b in range(x.shape[0]):
+        best, where = -float("inf"), None
+        for j, (m, ok) in enumerate(zip(maps, valid)):
+            if ok[b].any():
+                v = m[b][ok[b]].max().item()
+                if v > best:
+                    best = v
+                    r, row, col = (m[b] == v).logical_and(ok[b]).nonzero()[0].tolist()
+                    where = (j, r, row, col)
+        values.append(0.0 if where is None else float(target_maps[where[0]][b, where[1], where[2], where[3]]))
+    return torch.tensor(values)
+
+
+def test_the_double_dqn_target_bootstraps_the_target_net_at_the_online_argmax(dataset):
+    """Non-terminal samples with reward 0: y = gamma * Q_target(s', argmax_a' Q_online(s', a'))
+    exactly, with online and target networks that differ; y = 0 where s' shows no fabric."""
+    torch.manual_seed(3)
+    online_net, target_net = FoldFCN(), FoldFCN()
+    q = PixelQ(online_net, TRAIN_GRID, 32)
+    loss = FoldDQNLoss(q, gamma=0.5)
+    with torch.no_grad():  # the target parameters: another network's, known here
+        for (key, p) in loss.target_value_network_params.flatten_keys().items():
+            p.copy_(dict(target_net.named_parameters())[key.replace("net.", "", 1).replace("_", ".")])
+    rb = dataset.sampler_buffer(6)
+    rb.append_transform(HindsightGoals(dataset.storage, ratio=0.0, seed=1))
+    batch = rb.sample()
+    batch["next", "reward"] = torch.zeros_like(batch["next", "reward"])
+    batch["next", "terminated"] = torch.zeros_like(batch["next", "terminated"])
+    batch["next", "fabric_mask"][0] = False  # sample 0: no fabric in s'
+    expected = 0.5 * _expected_next_value(PixelQ(online_net, TRAIN_GRID, 32), PixelQ(target_net, TRAIN_GRID, 32), batch["next"])
+    assert expected[0] == 0 and (expected[1:] != 0).all()
+    x_next = observation_input(batch["next", "pixels"], batch["next", "goal_pixels"])
+    got = 0.5 * loss.next_values(batch["next"], x_next, torch.ones(6, dtype=torch.bool))
+    torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-7)
+    assert loss(batch)["target"].item() == pytest.approx(float(expected.mean()), rel=1e-6)
+    # the online network's own values at its argmax are not what is bootstrapped
+    own = 0.5 * _expected_next_value(PixelQ(online_net, TRAIN_GRID, 32), PixelQ(online_net, TRAIN_GRID, 32), batch["next"])
+    assert not torch.allclose(own[1:], expected[1:])
+
+
+def test_terminal_samples_skip_the_greedy_search_with_the_same_loss(dataset):
+    """The greedy argmax runs only where a target bootstraps; loss, targets and gradients equal the
+    computation that bootstraps every sample and zeroes the terminal ones afterwards."""
+    q = PixelQ(FoldFCN(), TRAIN_GRID, 32)
+    loss = FoldDQNLoss(q, gamma=0.5)
+    rb = dataset.sampler_buffer(10)
+    rb.append_transform(HindsightGoals(dataset.storage, ratio=0.5, seed=4))
+    batch = rb.sample()
+    terminal = batch["next", "terminated"].reshape(-1)
+    assert 0 < int(terminal.sum()) < 10
+    x_next = observation_input(batch["next", "pixels"], batch["next", "goal_pixels"])
+    with torch.no_grad():
+        every = loss.next_values(batch["next"], x_next, torch.ones(10, dtype=torch.bool))
+        skipped = loss.next_values(batch["next"], x_next, ~terminal)
+    assert (skipped[terminal] == 0).all()
+    torch.testing.assert_close(skipped[~terminal], every[~terminal], rtol=1e-6, atol=1e-7)
+    reference = batch["next", "reward"].reshape(-1) + 0.5 * torch.where(terminal, 0.0, every)
+    out = loss(batch)
+    assert out["target"].item() == pytest.approx(float(reference.mean()), rel=1e-6)
 
 
 def test_augmentation_moves_images_and_pick_together():
@@ -108,6 +181,30 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(dataset, tmp_p
     assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
     q = load_q(tmp_path / "resumed" / "checkpoint.pt")
     assert q.scaled == (method == "scaled") and q.geometry.resolution == 32
+
+
+def test_resume_across_a_target_update_inside_the_early_stop_window_is_exact(dataset, tmp_path):
+    """Resumed at step 5: the target network was refreshed at step 3 and is again at step 6, and the
+    early-stop window (8 steps, a threshold that fires once it is full) is half full. The resumed run
+    stops at the same step with the same parameters, target, optimiser state and window, tensor for tensor."""
+    base = dict(dataset=str(dataset.path), checkpoint_every=5, progress=False, target_update=3,
+                early_stop_window=8, early_stop_loss=1e9, steps=50)
+    straight = train(TrainConfig(out=str(tmp_path / "straight"), **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), **{**base, "steps": 5}))
+    resumed = train(TrainConfig(out=str(tmp_path / "resumed"), **base))
+    assert straight.stopped_early and resumed.stopped_early and straight.steps == resumed.steps == 8
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)
+    assert a["loss_module"].keys() == b["loss_module"].keys()
+    for key in a["loss_module"]:
+        assert torch.equal(a["loss_module"][key], b["loss_module"][key]), key
+    target = [k for k in a["loss_module"] if "target" in k]
+    assert target and any(not torch.equal(a["loss_module"][k], a["loss_module"][k.replace("target_", "")]) for k in target)
+    for sa, sb in zip(a["optimiser"]["state"].values(), b["optimiser"]["state"].values()):
+        for key in sa:
+            assert torch.equal(torch.as_tensor(sa[key]), torch.as_tensor(sb[key])), key
+    assert a["recent"] == b["recent"] and a["updater_counter"] == b["updater_counter"] and a["step"] == b["step"] == 8
+    assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
 
 
 def test_checkpoints_from_before_the_fcn_was_a_tensordict_module_still_load_and_resume(dataset, tmp_path):

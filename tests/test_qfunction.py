@@ -7,7 +7,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 
 from envs import FoldStatus, ResetMode
 from foldrl.action_grid import TEST_GRID, TRAIN_GRID
-from foldrl.models import FoldFCN
+from foldrl.models import FCNLayers, FoldFCN
 from foldrl.policies import GreedyFoldPolicy
 from foldrl.qfunction import PixelQ, argmax_bins, observation_input
 
@@ -20,6 +20,72 @@ def test_fcn_keeps_the_input_resolution(size):
     out = net(TensorDict({"q_input": torch.randn(2, 6, size, size)}, batch_size=[2]))["q_heatmaps"]
     assert out.shape == (2, 3, size, size)
     assert sum(p.numel() for p in net.parameters()) == (6 * 32 * 25 + 32) + 3 * (32 * 32 * 25 + 32) + 2 * (32 * 32 * 9 + 32) + (32 * 3 + 3)
+
+
+# An output pixel of the FCN reads input pixels up to 44 px away (measured: one input pixel changes
+# outputs from 37 px before it to 44 px after it); comparisons keep this far from every edge.
+_REACH = 48
+
+
+@pytest.mark.parametrize("size", [184, 187])
+def test_shifting_the_content_by_8_px_shifts_the_map_by_exactly_8_px(size):
+    """The heatmaps are aligned with the image everywhere, not stretched toward one side: a shift by
+    the network's stride moves the map by the same amount, also on inputs that are no multiple of 8."""
+    torch.manual_seed(1)
+    net = FCNLayers().eval()
+    x = torch.rand(1, 6, size, size) - 0.5
+    with torch.no_grad():
+        out = net(x)[0, 0]
+        moved = net(torch.roll(x, shifts=(8, 8), dims=(2, 3)))[0, 0]
+    inner = slice(_REACH, size - _REACH - 8)
+    shifted = slice(_REACH + 8, size - _REACH)
+    torch.testing.assert_close(moved[shifted, shifted], out[inner, inner], rtol=0, atol=1e-5)
+
+
+def test_a_canvas_padded_further_gives_the_same_values_on_its_own_pixels():
+    """A 91 px input (the diagonal of 64 px) and the same content padded to 96 or 128 px give the same
+    heatmap on the 91 px image away from the padded edge: the map is cropped, never resized."""
+    torch.manual_seed(2)
+    net = FCNLayers().eval()
+    x = torch.rand(1, 6, 91, 91) - 0.5
+    with torch.no_grad():
+        out = net(x)[0, 0]
+        for size in (96, 128):
+            padded = torch.nn.functional.pad(x, (0, size - 91, 0, size - 91), mode="replicate")
+            far = slice(0, 96 - _REACH)
+            torch.testing.assert_close(net(padded)[0, 0][far, far], out[far, far], rtol=0, atol=1e-5)
+
+
+def test_the_8x3_bins_of_the_16x5_grid_give_the_8x3_maps_and_the_new_bins_decode_to_their_folds(env):
+    """An 8x3-trained network on the 16x5 test-time grid: every second rotation and the scales 2, 1, 0.5
+    give exactly the training grid's maps; the new bins are 22.5 deg turns and 8.67 / 19.5 cm folds,
+    which the env executes."""
+    res = env.camera.resolution
+    q8 = PixelQ(FoldFCN(), TRAIN_GRID, res)
+    q16 = q8.with_grid(TEST_GRID)
+    td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT))}, []))
+    x = observation_input(td["pixels"][None], td["pixels"][None].flip(1))
+    mask = td["fabric_mask"][None]
+    with q8.evaluating():
+        maps8, valid8 = q8.all_maps(x, mask)
+        maps16, valid16 = q16.all_maps(x, mask)
+    for j8, j16 in enumerate((0, 2, 4)):  # scales 2, 1, 0.5
+        assert q16.geometry.canvas(j16) == q8.geometry.canvas(j8)
+        torch.testing.assert_close(maps16[j16][:, ::2], maps8[j8], rtol=0, atol=0)
+        assert torch.equal(valid16[j16][:, ::2], valid8[j8])
+    geo = q16.geometry
+    centre = torch.tensor([geo.canvas(1) // 2]), torch.tensor([geo.canvas(3) // 2])
+    new_bins = [(1, 1, centre[0]), (3, 3, centre[1])]  # (rotation, scale, canvas pixel)
+    for rot, scale, c in new_bins:
+        action = geo.action_of(torch.tensor([rot]), torch.tensor([scale]), c, c)[0]
+        assert float(action[2]) == pytest.approx(math.radians(22.5 * rot), abs=1e-6)
+        assert float(action[3]) == pytest.approx((0.13 / 1.5, 0.195)[scale == 3], abs=1e-6)
+        td = env.reset(TensorDict({"reset_mode": torch.tensor(int(ResetMode.FLAT))}, []))
+        before = td["fabric_mask"].clone()
+        td.set("action", action)
+        out = env.step(td)["next"]
+        assert int(out["fold_status"]) == FoldStatus.OK
+        assert int((out["fabric_mask"] != before).sum()) > 20  # the towel did fold
 
 
 @pytest.mark.parametrize("scaled", [True, False])
