@@ -24,7 +24,9 @@ Paper goals (Lee et al. 2020, Fig. 3):
 
 * ``small_inward``: the bottom-right corner folded a little inward (6.5 cm along the diagonal).
 * ``double_inward``: two opposite corners (bottom-right, top-left) folded inward 13 cm each.
-* ``four_corners_inward``: all four corners folded so their tips meet at the centre (a diamond).
+* ``four_corners_inward``: all four corners folded 13 cm toward the centre (b's two, then the other
+  two; "multiple folds of different angles" with one distance, as the paper's policy made it with the
+  training bins).
 * ``triangle``: folded once along the diagonal (bottom-right half over the top-left half).
 * ``double_straight``: folded in half (right over left), then in half again (top over bottom):
   a quarter square of four layers.
@@ -34,6 +36,8 @@ Test-time goals, each needing a bin absent from training (paper Fig. 6):
 
 * ``edge_22deg``: the right edge folded 13 cm inward at 157.5 deg (needs 16 rotation bins).
 * ``edge_19cm``: the right edge folded 19.5 cm inward (needs scale 2/3: 13 cm / 0.667).
+* ``four_corners_centre``: the four corners folded so their tips meet at the centre, a diamond
+  (its creases need folds longer than 13 cm and shorter than 26 cm: scale 2/3, 19.5 cm).
 """
 
 from __future__ import annotations
@@ -129,6 +133,7 @@ def _corner_crease(sx: int, sy: int, crease_from_tip: float) -> Fold:
 
 
 _EDGE = 0.15 - EDGE_INSET
+_FOUR_CORNERS = ((1, -1), (-1, 1), (1, 1), (-1, -1))  # b)'s two corners first
 
 
 def _triangle_in_half(along: float, across: float) -> Fold:
@@ -184,10 +189,9 @@ _PROGRAMS = [
     ),
     FoldProgram(
         "four_corners_inward", "c) four corners inward",
-        # creases at half the half-diagonal, so the tips land at the centre; 3 mm short of that keeps each
-        # crease clear of the flaps already folded.
-        tuple(_corner_crease(sx, sy, _HALF_DIAGONAL / 2 - 0.003) for sx, sy in ((1, -1), (-1, 1), (1, 1), (-1, -1))),
-        "each corner folded toward the centre so the four tips (nearly) meet there",
+        # the paper's c) continues b): the other two corners folded the same 13 cm, a training bin
+        tuple(_corner_in(sx, sy, EDGE_INSET, 0.13) for sx, sy in _FOUR_CORNERS),
+        "all four corners folded 13 cm toward the centre: an octagon, the flaps' tips 5 cm short of the centre",
     ),
     FoldProgram(
         "triangle", "d) triangle", (_corner_crease(1, -1, _HALF_DIAGONAL),),
@@ -208,6 +212,14 @@ _PROGRAMS = [
     FoldProgram(
         "edge_19cm", "h) edge 19.5 cm", (Fold((0.14, 0.0), math.pi, 0.195),),
         "right edge folded 19.5 cm inward (needs scale 2/3)",
+        test_time=True,
+    ),
+    FoldProgram(
+        "four_corners_centre", "i) four corners to the centre",
+        # creases at half the half-diagonal less 3 mm (clear of the flaps already folded), so the tips
+        # land 6 mm short of the centre; folded 19.5 cm with the crease kept, the pick lies 5.6 mm in from the tip
+        tuple(_corner_crease(sx, sy, _HALF_DIAGONAL / 2 - 0.003).with_distance(0.195) for sx, sy in _FOUR_CORNERS),
+        "each corner folded toward the centre so the four tips (nearly) meet there: a diamond (needs scale 2/3)",
         test_time=True,
     ),
 ]

@@ -8,44 +8,70 @@ fold, and the frames and folds of each trial (for GIFs).
 
 Policies: anything that writes ``action`` from a fold-env tensordict -- the greedy Q policy, the
 random data-collection policy, or :class:`OracleProgramPolicy`, which replays the goal's own fold
-program (the upper bound).
+program (the upper bound) or, given a grid, that program snapped to the grid (the grid oracle: the
+upper bound of a learned policy on that grid).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from envs import FoldEnv, ResetMode, reset_request
-from envs.goals import GOALS, fold_to_action, get_goal, make_goal, place_program
+from envs.goals import GOALS, Fold, fold_to_action, get_goal, make_goal, place_program
 from envs.pictures import draw_fold_arrow, upscale
+from foldrl.action_grid import ActionGrid, GridGeometry
 
-__all__ = ["OracleProgramPolicy", "GoalEvaluation", "goal_images", "evaluate_policy", "pad_iou_curves", "results_table"]
+__all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "goal_images", "evaluate_policy", "pad_iou_curves", "results_table"]
+
+
+def snap_fold(fold: Fold, grid: ActionGrid) -> Fold:
+    """The fold of ``grid`` nearest ``fold``: the angle rounded to the nearest rotation bin, then the
+    distance to the nearest of the grid's distances with the crease kept (``Fold.with_distance``)."""
+    step = 2 * math.pi / grid.rotations
+    angle = (round(fold.angle / step) % grid.rotations) * step
+    distances = grid.distances.tolist()
+    distance = min(distances, key=lambda d: abs(d - fold.distance))
+    return Fold(fold.pick, angle, fold.distance).with_distance(distance)
 
 
 class OracleProgramPolicy(TensorDictModuleBase):
     """Replays a goal's fold program (fold k at the k-th step after reset, then repeats the last), placed
     on the towel as the episode's first observation shows it, as ``run_program`` does (in workspace
-    coordinates when that observation shows no flat towel)."""
+    coordinates when that observation shows no flat towel).
+
+    With ``grid`` it is the *grid oracle*: each fold snapped to that grid (:func:`snap_fold`) and its
+    pick moved to the nearest pixel of the bin's rotated/scaled canvas, so every action is one that a
+    learned policy on the grid can choose (``GridGeometry.bins_of`` / ``action_of``): the honest upper
+    bound of a learned policy on that grid."""
 
     in_keys = ["fold_count", "fabric_mask"]
     out_keys = ["action"]
 
-    def __init__(self, env: FoldEnv, goal: str) -> None:
+    def __init__(self, env: FoldEnv, goal: str, grid: ActionGrid | None = None) -> None:
         super().__init__()
         self.env, self.goal = env, get_goal(goal)
+        self.geometry = None if grid is None else GridGeometry(grid, env.camera.resolution)
         self.actions: list = []
+
+    def _action(self, fold: Fold) -> torch.Tensor:
+        if self.geometry is None:
+            return fold_to_action(self.env, fold)
+        rot, scale, row, col, _ = self.geometry.bins_of(fold_to_action(self.env, snap_fold(fold, self.geometry.grid)))
+        return self.geometry.action_of(rot, scale, row, col)[0]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = int(tensordict["fold_count"].reshape(-1)[0])
         if k == 0 or not self.actions:  # a new episode: place the program on the towel where it lies
             mask = tensordict["fabric_mask"].reshape(tensordict["fabric_mask"].shape[-2:]).cpu().numpy()
             folds, _ = place_program(self.env, self.goal, mask)
-            self.actions = [fold_to_action(self.env, f) for f in folds]
+            self.actions = [self._action(f) for f in folds]
         tensordict.set("action", self.actions[min(k, len(self.actions) - 1)].clone())
         return tensordict
 

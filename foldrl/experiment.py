@@ -5,7 +5,8 @@
    grid, as in the paper: the random policy folds in the training bins. Parallel runs that share a
    dataset wait for each other on a file lock.
 2. trains ``method`` on it (``scaled`` / ``noscale``; resumable checkpoint under ``out/train``), or
-   nothing for the baselines (``random``, the data-collection policy; ``oracle``, the goal's program).
+   nothing for the baselines (``random``, the data-collection policy; ``oracle``, the goal's program;
+   ``grid_oracle``, that program snapped to the evaluation grid).
 3. evaluates it under the protocol on the test-time grid ``test_grid``. ``rotations=0`` means the
    training grid. The no-scale ablation is evaluated on its trained distances only.
 4. writes ``out/metrics.json``, ``results.md`` / ``.csv`` and ``iou_curves.png``, and logs the
@@ -42,12 +43,12 @@ from foldrl.training import TrainConfig, load_q, train
 
 __all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS"]
 
-METHODS = ("scaled", "noscale", "random", "oracle")
+METHODS = ("scaled", "noscale", "random", "oracle", "grid_oracle")
 
 
 @dataclass
 class ExperimentConfig:
-    method: str = "scaled"  # scaled | noscale | random | oracle
+    method: str = "scaled"  # scaled | noscale | random | oracle | grid_oracle
     collect: CollectConfig = field(default_factory=CollectConfig)  # the dataset; its grid is the training grid
     train: TrainConfig = field(default_factory=TrainConfig)
     test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # rotations 0: the training grid
@@ -124,8 +125,10 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
                 q = q.with_grid(test_grid)  # the no-scale ablation refuses distances it was not trained on
             policies = {cfg.method: lambda goal: GreedyFoldPolicy(q)}
         else:
-            policies = baseline_policies(env, train_grid, cfg.collect.centre_bias, cfg.eval.seed,
-                                         random=cfg.method == "random", oracle=cfg.method == "oracle")
+            # the random policy folds in the training bins; the grid oracle in the evaluated grid's
+            grid = test_grid if cfg.method == "grid_oracle" else train_grid
+            policies = baseline_policies(env, grid, cfg.collect.centre_bias, cfg.eval.seed, random=cfg.method == "random",
+                                         oracle=cfg.method == "oracle", grid_oracle=cfg.method == "grid_oracle")
         methods = evaluate_methods(env, policies, cfg.eval)
         env.close()
         header = (f"`{cfg.method}` on `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; train grid "

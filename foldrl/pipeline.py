@@ -3,7 +3,8 @@
 Evaluated under one protocol (:mod:`foldrl.evaluation`): the trained policy on the training grid,
 the scaled policy also on the finer test-time grid (16 rotations x 5 scales, no retraining), the
 other method trained on the same dataset (the no-scale ablation beside the scaled method), the
-random data-collection policy, and the oracle that replays each goal's program (upper bound).
+random data-collection policy, the oracle that replays each goal's program (upper bound), and the
+grid oracle, that program snapped to the training grid (the upper bound of a learned policy there).
 Outputs under ``out``: ``results.md`` / ``results.csv`` (goals x methods, successes out of trials),
 ``iou_curves.png``, ``rollout_<goal>.gif`` and ``heatmap_<goal>.png`` for the trained policy, and
 ``train/`` (checkpoint, losses; ``train_<other>/`` for the ablation trained on the same dataset when
@@ -34,7 +35,7 @@ from foldrl.settings import CollectConfig
 from foldrl.training import TrainConfig, load_q, train
 
 __all__ = [
-    "EvalConfig", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "eval_env", "evaluate_methods",
+    "BASELINES", "EvalConfig", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "eval_env", "evaluate_methods",
     "run_pipeline", "write_report",
 ]
 
@@ -45,7 +46,7 @@ class EvalConfig:
     max_folds: int = 5
     goals: tuple[str, ...] = ()  # empty: every goal of the library
     test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
-    baselines: bool = True  # random policy and program oracle under the same protocol
+    baselines: bool = True  # random policy, program oracle and grid oracle under the same protocol
     ablation: bool = True  # also train the other method (no-scale beside scaled) on the same dataset
     seed: int = 0
     progress: bool = True
@@ -88,19 +89,27 @@ def eval_env(env_cfg, eval_cfg: EvalConfig):
     return env_cfg.make(seed=eval_cfg.seed, max_folds=max(10, eval_cfg.max_folds))
 
 
-def baseline_policies(env, grid, centre_bias: float, seed: int, random: bool = True, oracle: bool = True) -> dict:
-    """The random data-collection policy and the program oracle, as policy factories per goal."""
+BASELINES = ("random", "oracle", "grid_oracle")
+
+
+def baseline_policies(env, grid, centre_bias: float, seed: int, random: bool = True, oracle: bool = True,
+                      grid_oracle: bool = True) -> dict:
+    """The random data-collection policy, the program oracle and the grid oracle (the program snapped
+    to ``grid``, the learned policy's bins), as policy factories per goal."""
     policies = {}
     if random:
         policies["random"] = lambda goal: RandomFoldPolicy(grid, centre_bias, seed=seed)
     if oracle:
         policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
+    if grid_oracle:
+        policies["grid_oracle"] = lambda goal: OracleProgramPolicy(env, goal, grid)
     return policies
 
 
-def evaluate_methods(env, policies: dict, cfg: EvalConfig) -> dict[str, dict[str, GoalEvaluation]]:
+def evaluate_methods(env, policies: dict, cfg: EvalConfig, goals_pixels: dict | None = None) -> dict[str, dict[str, GoalEvaluation]]:
+    """Every policy under the protocol on the same goal images (``goals_pixels``, made here when not given)."""
     goals = list(cfg.goals) or list(GOALS)
-    pictures = goal_images(env, goals)
+    pictures = goals_pixels if goals_pixels is not None else goal_images(env, goals)
     return {
         name: evaluate_policy(env, make, goals=goals, trials=cfg.trials, max_folds=cfg.max_folds, seed=cfg.seed,
                               progress=cfg.progress, label=name, goals_pixels=pictures)

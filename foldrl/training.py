@@ -4,7 +4,9 @@ Adam (lr 1e-4), batch 10, gamma 0.5, Huber loss (the paper); hindsight relabelli
 augmentation as replay-buffer transforms; the target network copied from the online one every
 ``target_update`` steps (TorchRL ``HardUpdate``; the paper does not give an interval); early stop
 once the mean loss over the last ``early_stop_window`` steps is below ``early_stop_loss`` (paper:
-0.05, reached after ~20k steps), else stop at ``steps``.
+0.05, reached after ~20k steps), else stop at ``steps``; the step at which the paper's 0.05 rule
+fires is recorded either way (``paper_stop_step``). ``snapshots`` keeps the policy of chosen steps
+beside the checkpoint, for learning curves.
 
 Checkpoints (``<out>/checkpoint.pt``, atomically replaced every ``checkpoint_every`` steps and at
 the end) hold the online and target parameters, the optimiser, every random generator and the
@@ -38,6 +40,7 @@ from foldrl.relabel import HindsightGoals, RandomRigidShift
 __all__ = ["TrainConfig", "TrainResult", "train", "build_q", "load_q"]
 
 METHODS = ("scaled", "noscale")
+PAPER_EARLY_STOP_LOSS = 0.05  # the paper's rule; the step where it would have fired is recorded whatever early_stop_loss says
 
 
 @dataclass
@@ -56,6 +59,7 @@ class TrainConfig:
     augment_rotation_deg: float = 3.0
     augment_shift_m: float = 0.005
     checkpoint_every: int = 500
+    snapshots: tuple[int, ...] = ()  # steps whose policy is also kept, as <out>/snapshots/step_<k>.pt (learning curves)
     seed: int = 0
     compute: str = "auto"  # fp32, bf16 (channels_last + bf16 autocast) or auto: the faster on this machine
     threads: int = 0  # torch threads (0: leave as is)
@@ -136,7 +140,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
     meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "dataset": str(cfg.dataset),
             "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name}
 
-    step, recent, stopped_early = 0, deque(maxlen=cfg.early_stop_window), False
+    step, recent, stopped_early, paper_stop_step = 0, deque(maxlen=cfg.early_stop_window), False, None
     if resumed is not None:
         state = resumed
         if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
@@ -149,6 +153,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         augment.generator.set_state(state["rng"]["augment"])
         step, recent = state["step"], deque(state["recent"], maxlen=cfg.early_stop_window)
         stopped_early = state.get("stopped_early", False)
+        paper_stop_step = state.get("paper_stop_step")
 
     def save() -> None:
         _atomic_save(
@@ -162,9 +167,14 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
                 "step": step,
                 "recent": list(recent),
                 "stopped_early": stopped_early,
+                "paper_stop_step": paper_stop_step,
             },
             ckpt_path,
         )
+
+    def snapshot() -> None:
+        (out / "snapshots").mkdir(exist_ok=True)
+        _atomic_save({"meta": meta, "q": loss_module.export_q().state_dict(), "step": step}, out / "snapshots" / f"step_{step}.pt")
 
     import wandb
 
@@ -201,8 +211,13 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
                 run.log({k: float(v) for k, v in metrics.items()} | {"mean_loss": sum(recent) / len(recent)}, step=step)
                 bar.set_postfix(loss=f"{sum(recent) / len(recent):.4f}")
             bar.update()
-            if len(recent) == cfg.early_stop_window and sum(recent) / len(recent) < cfg.early_stop_loss:
+            full = len(recent) == cfg.early_stop_window
+            if full and paper_stop_step is None and sum(recent) / len(recent) < PAPER_EARLY_STOP_LOSS:
+                paper_stop_step = step
+            if full and sum(recent) / len(recent) < cfg.early_stop_loss:
                 stopped_early = True
+            if step in cfg.snapshots:
+                snapshot()
             if step % cfg.checkpoint_every == 0:
                 losses_csv.flush()
                 save()
@@ -214,6 +229,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
             run.finish()
     (out / "train_summary.json").write_text(
         json.dumps({"steps": step, "stopped_early": stopped_early, "final_mean_loss": sum(recent) / max(1, len(recent)),
+                    "paper_stop_step": paper_stop_step, "compute": compute.name, "compute_reason": compute.reason,
                     "seconds_this_session": time.time() - start, "steps_this_session": step - done_before}, indent=2)
     )
     return TrainResult(out, step, stopped_early, sum(recent) / max(1, len(recent)), time.time() - start)

@@ -1,6 +1,8 @@
-"""The random data-collection policy (and the program oracle) under the evaluation protocol.
+"""The baselines under the evaluation protocol: the random data-collection policy, the program oracle
+and the grid oracle (each goal's program snapped to ``grid``, the bins a learned policy acts in).
 
     python recipes/random_baseline.py --env.resolution=64
+    python recipes/random_baseline.py --env.backend=sapien --env.resolution=64 --methods=grid_oracle --eval.max_folds=4
 """
 
 from __future__ import annotations
@@ -9,8 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from foldrl.cli import run_recipe
-from foldrl.config import parse_config
-from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
+from foldrl.config import ConfigError, parse_config
+from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
 from foldrl.settings import EnvConfig, GridConfig
 
 
@@ -19,6 +21,7 @@ class RandomBaselineConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     centre_bias: float = 4.0
+    methods: tuple[str, ...] = BASELINES  # any of random, oracle, grid_oracle
     eval: EvalConfig = field(default_factory=EvalConfig)
     out: str = "runs/random_baseline"
 
@@ -26,10 +29,15 @@ class RandomBaselineConfig:
 def main(argv=None) -> int:
     def body():
         cfg = parse_config(RandomBaselineConfig(), argv, prog="recipes/random_baseline.py")
+        unknown = [m for m in cfg.methods if m not in BASELINES]
+        if unknown or not cfg.methods:
+            raise ConfigError(f"--methods={','.join(cfg.methods)}: choose one or more of {','.join(BASELINES)}")
         env = eval_env(cfg.env, cfg.eval)
-        policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, oracle=cfg.eval.baselines)
+        policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed,
+                                     **{m: m in cfg.methods for m in BASELINES})
         methods = evaluate_methods(env, policies, cfg.eval)
-        header = f"Random policy on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
+        header = (f"Baselines ({', '.join(cfg.methods)}) on `{cfg.env.backend}` at {cfg.env.resolution} px, grid "
+                  f"{cfg.grid.rotations}x{len(cfg.grid.scales)}, {cfg.eval.trials} trials per goal, up to {cfg.eval.max_folds} folds.")
         print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
 
     return run_recipe(body, kept="nothing is lost (an evaluation keeps no state)")

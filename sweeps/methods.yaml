@@ -1,9 +1,10 @@
 # The method comparison on one dataset (the paper's Table 1): the scaled FCN-DQN, the no-scale
-# ablation, the random data-collection policy, and the goal programs' oracle (the upper bound).
+# ablation, the random data-collection policy, the goal programs' oracle (the upper bound) and the
+# grid oracle (each program snapped to the training bins: the upper bound of a learned policy there).
 #   online:  wandb sweep sweeps/methods.yaml && wandb agent <entity/project/sweep_id>
-#   offline: python recipes/sweep.py sweeps/methods.yaml --parallel=2
+#   offline: python recipes/sweep.py --sweep=sweeps/methods.yaml --parallel=2
 name: methods
-description: scaled vs no-scale vs random vs oracle on the same random dataset
+description: scaled vs no-scale vs random vs oracle vs grid oracle on the same random dataset
 program: recipes/experiment.py
 method: grid
 metric:
@@ -11,7 +12,7 @@ metric:
   goal: maximize
 parameters:
   method:
-    values: [scaled, noscale, random, oracle]
+    values: [scaled, noscale, random, oracle, grid_oracle]
   collect.env.backend:
     value: ideal
   collect.env.resolution:

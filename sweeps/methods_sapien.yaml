@@ -5,7 +5,7 @@
 #   python recipes/sweep.py --sweep=sweeps/methods_sapien.yaml --parallel=2
 #   python recipes/report_sweep.py --results=runs/sweeps/methods_sapien/results.jsonl --paper=true
 name: methods_sapien
-description: scaled vs no-scale vs random vs oracle on the SAPIEN+cloth backend (reduced for a 2-core CPU)
+description: scaled vs no-scale vs random vs oracle vs grid oracle on the SAPIEN+cloth backend (reduced for a 2-core CPU)
 program: recipes/experiment.py
 method: grid
 metric:
@@ -13,7 +13,7 @@ metric:
   goal: maximize
 parameters:
   method:
-    values: [scaled, noscale, random, oracle]
+    values: [scaled, noscale, random, oracle, grid_oracle]
   collect.env.backend:
     value: sapien
   collect.env.resolution:

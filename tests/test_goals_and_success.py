@@ -19,7 +19,7 @@ from conftest import RES, rigid_pose
 
 def test_library_has_the_paper_goals_and_test_time_goals():
     assert PAPER_GOALS == ("small_inward", "double_inward", "four_corners_inward", "triangle", "double_straight", "double_triangle")
-    assert len(TEST_TIME_GOALS) == 2
+    assert TEST_TIME_GOALS == ("edge_22deg", "edge_19cm", "four_corners_centre")
     train_angles = {round(i * math.pi / 4, 6) for i in range(8)}
     train_distances = {0.065, 0.13, 0.26}
     for name in PAPER_GOALS:  # edge picks, each with a same-crease fold in the training bins
@@ -28,6 +28,13 @@ def test_library_has_the_paper_goals_and_test_time_goals():
             assert f.distance >= 0.065, (name, f)
     needs = [(round(f.angle % (2 * math.pi), 6) in train_angles, round(f.distance, 6) in train_distances) for n in TEST_TIME_GOALS for f in GOALS[n].folds]
     assert (False, True) in needs and (True, False) in needs  # one needs a new angle, one a new distance
+    # four corners inward folds every corner with b)'s 13 cm bin; the tips meet at the centre only on 19.5 cm
+    assert [f.distance for f in GOALS["four_corners_inward"].folds] == [0.13] * 4
+    assert GOALS["four_corners_inward"].folds[:2] == GOALS["double_inward"].folds
+    assert [round(f.distance, 6) for f in GOALS["four_corners_centre"].folds] == [0.195] * 4
+    for f in GOALS["four_corners_centre"].folds:  # crease 3 mm outside the quarter diagonal: the tip lands 6 mm short of the centre
+        crease = math.hypot(*f.pick) - f.distance / 2
+        assert 2 * crease - 0.15 * math.sqrt(2) == pytest.approx(0.006, abs=1e-6)
     with pytest.raises(ValueError, match="unknown goal 'spiral'"):
         get_goal("spiral")
 
@@ -225,7 +232,7 @@ def test_programs_are_placed_on_the_towel_where_it_lies():
     """With twice the default jitter (4 deg, 8 mm) the programs in fixed workspace coordinates miss the
     corners they are written for; placed on the located towel they make their goals."""
     env = make_env("ideal", resolution=RES, seed=0, flat_jitter_deg=4.0, flat_jitter_m=0.008)
-    for name in ("four_corners_inward", "double_triangle"):
+    for name in ("four_corners_centre", "double_triangle"):
         goal = make_goal(env, name)
         assert goal.towel_pose is not None and abs(goal.towel_pose.angle) < 1e-6  # the exact flat start
         runs = {

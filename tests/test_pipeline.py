@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import re
 import subprocess
@@ -8,10 +9,14 @@ from pathlib import Path
 
 import cv2
 import imageio.v2 as imageio
+import pytest
+import torch
 
-from envs import make_env
+from envs import ResetMode, make_env, reset_request
+from envs.goals import Fold
 from envs.newton_cloth import ClothConfig
-from foldrl.evaluation import OracleProgramPolicy, evaluate_policy, results_table
+from foldrl.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
+from foldrl.evaluation import OracleProgramPolicy, evaluate_policy, results_table, snap_fold
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, WANDB_MODE="disabled", PYTHONUNBUFFERED="1")
@@ -32,11 +37,43 @@ def test_oracle_reaches_every_goal_under_the_protocol():
         assert ev.iou[0][-1] > ev.iou[0][0] or ev.iou[0][0] > 0.9
 
 
+def test_the_grid_oracle_acts_on_its_grid_and_reaches_what_the_grid_can_make():
+    """The grid oracle's every action is a bin and canvas pixel of its grid (what a learned policy there
+    can choose); the 8x3 training bins make the paper goals, and the 22.5 deg edge needs the 16x5 grid."""
+    env = make_env("ideal", resolution=64, seed=0)
+    goals = ["small_inward", "four_corners_inward", "double_straight", "edge_22deg"]
+    for grid in (TRAIN_GRID, TEST_GRID):
+        geometry = GridGeometry(grid, 64)
+        policy = OracleProgramPolicy(env, "four_corners_inward", grid)
+        td = policy(env.reset(reset_request(ResetMode.FLAT_JITTERED)))
+        assert len(policy.actions) == 4
+        for action in policy.actions:
+            rot, scale, row, col, inside = geometry.bins_of(action[None])  # on the grid, or this raises
+            assert bool(inside) and float(grid.distances[int(scale)]) == pytest.approx(0.13, abs=1e-6)
+            torch.testing.assert_close(geometry.action_of(rot, scale, row, col)[0], action)
+        assert torch.equal(td["action"], policy.actions[0])
+    counts = {
+        name: {g: ev.success_count for g, ev in evaluate_policy(
+            env, lambda goal, grid=grid: OracleProgramPolicy(env, goal, grid), goals=goals, trials=5, progress=False).items()}
+        for name, grid in (("8x3", TRAIN_GRID), ("16x5", TEST_GRID))
+    }
+    assert counts["8x3"] == {"small_inward": 5, "four_corners_inward": 5, "double_straight": 5, "edge_22deg": 0}, counts
+    assert counts["16x5"] == {g: 5 for g in goals}, counts
+
+
+def test_snap_fold_rounds_the_angle_then_keeps_the_crease():
+    fold = Fold((0.10, 0.0), math.radians(170.0), 0.18)
+    snapped = snap_fold(fold, TRAIN_GRID)
+    assert snapped.angle == pytest.approx(math.pi) and snapped.distance == pytest.approx(0.13)
+    # the crease (the bisector of pick and place) of the 180 deg fold stays where it was: x = 0.10 - 0.09
+    assert snapped.pick[0] - snapped.distance / 2 == pytest.approx(0.10 - 0.09) and snapped.pick[1] == pytest.approx(0.0)
+
+
 def test_the_oracle_places_its_program_on_the_towel_where_it_lies():
     """With twice the default jitter the programs in fixed workspace coordinates miss their corners
     (``tests/test_goals_and_success.py``); the oracle reads the towel's pose from the first observation."""
     env = make_env("ideal", resolution=64, seed=0, flat_jitter_deg=4.0, flat_jitter_m=0.008)
-    goals = ["four_corners_inward", "double_triangle"]
+    goals = ["four_corners_centre", "double_triangle"]
     res = evaluate_policy(env, lambda goal: OracleProgramPolicy(env, goal), goals=goals, trials=10, progress=False)
     assert {goal: ev.success_count for goal, ev in res.items()} == {goal: 10 for goal in goals}
 
@@ -47,14 +84,14 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     first = _run(args)
     assert first.returncode == 0, first.stdout + first.stderr
     table = (out / "results.md").read_text()
-    for column in ("scaled", "scaled 16x5", "noscale", "random", "oracle"):
+    for column in ("scaled", "scaled 16x5", "noscale", "random", "oracle", "grid_oracle"):
         assert f" {column} |" in table
     assert "| triangle |" in table and "| small_inward |" in table
     assert cv2.imread(str(out / "iou_curves.png")) is not None
     assert cv2.imread(str(out / "heatmap_triangle.png")) is not None
     assert len(imageio.mimread(out / "rollout_triangle.gif")) >= 2
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "noscale", "random", "oracle"}
+    assert summary["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "noscale", "random", "oracle", "grid_oracle"}
     assert (out / "train_noscale" / "checkpoint.pt").exists()  # the ablation, trained on the same dataset
     losses = (out / "train" / "losses.csv").read_text()
     # the same command again: dataset complete, training done -> nothing is recollected or retrained
@@ -103,7 +140,7 @@ def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path
     assert physics["cloth"] == json.loads(json.dumps(asdict(ClothConfig())))
     assert physics["move_time"] == 0.9 and physics["grasp_radius"] == 0.016
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["results"]) == {"scaled", "random", "oracle"} and summary["train_steps"] == 4
+    assert set(summary["results"]) == {"scaled", "random", "oracle", "grid_oracle"} and summary["train_steps"] == 4
     assert "| small_inward |" in (out / "results.md").read_text()
     assert cv2.imread(str(out / "heatmap_small_inward.png")) is not None
 
@@ -114,6 +151,11 @@ def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path
     ok = _run([*args, "--eval.trials=2"])
     assert ok.returncode == 0, ok.stderr
     table = (tmp_path / "rb" / "results.md").read_text()
-    assert "| goal | random | oracle |" in table and re.search(r"\| triangle \| [0-2]/2 \| [0-2]/2 \|", table), table
+    assert "| goal | random | oracle | grid_oracle |" in table and re.search(r"\| triangle \| [0-2]/2 \| [0-2]/2 \| [0-2]/2 \|", table), table
     bad = _run([*args, "--eval.trials=0"])
     assert bad.returncode == 2 and "error: trials and max_folds must be >= 1, got 0" in bad.stderr and "Traceback" not in bad.stderr
+    one = _run([*args, "--eval.trials=1", "--methods=grid_oracle", f"--out={tmp_path / 'go'}"])
+    assert one.returncode == 0, one.stderr
+    assert "| goal | grid_oracle |" in (tmp_path / "go" / "results.md").read_text()
+    typo = _run([*args, "--methods=grid_orcale"])
+    assert typo.returncode == 2 and "--methods=grid_orcale: choose one or more of random,oracle,grid_oracle" in typo.stderr

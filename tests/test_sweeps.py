@@ -35,7 +35,7 @@ def test_every_sweep_yaml_validates_against_the_wandb_schema(path):
 
 def test_the_sweeps_cover_the_comparisons():
     methods = expected_grid(load_sweep(ROOT / "sweeps/methods.yaml"))
-    assert sorted(p["method"] for p in methods) == ["noscale", "oracle", "random", "scaled"]
+    assert sorted(p["method"] for p in methods) == ["grid_oracle", "noscale", "oracle", "random", "scaled"]
     bins = expected_grid(load_sweep(ROOT / "sweeps/bins.yaml"))
     assert len(bins) == 3 * 3 * 2
     assert {p["collect.grid.rotations"] for p in bins} == {4, 8, 16}

@@ -1,0 +1,235 @@
+"""Learning curves: the policies that training kept along the way (``TrainConfig.snapshots``), each
+evaluated under the protocol, beside the baselines, as a table and a plot of successes against steps.
+
+``run_learning_curve(cfg)`` evaluates every snapshot ``<run>/snapshots/step_<k>.pt`` of each training
+run in ``cfg.runs`` on the same goal images and trial seed, and the baselines once. Each result is
+written as it finishes (``<out>/<run>/step_<k>.json``, ``<out>/baselines/<name>.json``), so an
+interrupted curve resumes where it stopped and a longer training run only adds its new snapshots.
+The goal images are made once and kept in ``<out>/goal_images.npz`` (on the physical backend every
+goal costs real folds), refused when the env settings differ.
+
+Beside the trials, each snapshot gets a diagnostic that costs no fold: on the exact flat start, where
+its Q ranks the grid oracle's first fold (the goal's program snapped to the policy's own grid) among
+every bin and fabric pixel (``oracle_rank``: the fraction of choices it values higher; 0 means the
+greedy policy would make the oracle's fold).
+
+Outputs: ``curve.csv`` (one row per run, step and goal), ``curve.md`` and ``curve.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs import ResetMode, reset_request
+from envs.goals import PAPER_GOALS, get_goal
+from foldrl.config import config_to_dict
+from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, goal_images
+from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
+from foldrl.policies import GreedyFoldPolicy
+from foldrl.qfunction import PixelQ
+from foldrl.settings import EnvConfig
+from foldrl.training import load_q
+
+__all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "snapshot_steps"]
+
+
+@dataclass
+class CurveConfig:
+    """``recipes/learning_curve.py``: evaluate the kept snapshots of training runs."""
+
+    runs: tuple[str, ...] = ()  # training folders (TrainConfig.out) holding snapshots/step_<k>.pt
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien", resolution=64))
+    # seed 1: settings and checkpoints are chosen on this curve, the final tables use seed 0
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(
+        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, test_grid=False, baselines=False, ablation=False))
+    baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
+    centre_bias: float = 4.0  # of the random baseline
+    steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
+    out: str = "runs/learning_curve"
+
+
+def snapshot_steps(run: Path) -> dict[int, Path]:
+    """The snapshots a training run kept: ``{step: path}``."""
+    found = {}
+    for path in (Path(run) / "snapshots").glob("step_*.pt"):
+        try:
+            found[int(path.stem.split("_", 1)[1])] = path
+        except ValueError:
+            continue
+    return dict(sorted(found.items()))
+
+
+def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> dict:
+    """Where ``q`` ranks the grid oracle's first fold of ``goal`` on the exact flat start: its Q, the
+    greedy Q, and the fraction of valid (bin, pixel) choices valued above it."""
+    td = env.reset(reset_request(ResetMode.FLAT, goal_pixels))
+    oracle = OracleProgramPolicy(env, goal, q.grid)(td.clone())["action"]
+    rot, scale, row, col, _ = q.geometry.bins_of(oracle[None])
+    with q.evaluating():
+        q_maps, valid = q.read_maps(q(td.select(*q.in_keys)))
+        greedy = GreedyFoldPolicy(q)(td.clone())
+    values = torch.cat([m[v] for m, v in zip(q_maps, valid)])
+    value = float(q_maps[int(scale)][0, int(rot), int(row), int(col)])
+    return {
+        "oracle_q": value,
+        "greedy_q": float(greedy["q_value"]),
+        "oracle_rank": float((values > value).float().mean()),
+        "oracle_bin": [int(rot), int(scale)],
+        "greedy_bin": [int(greedy["rotation_index"]), int(greedy["scale_index"])],
+    }
+
+
+def _counts(res: dict[str, GoalEvaluation]) -> dict[str, int]:
+    return {g: ev.success_count for g, ev in res.items()}
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str, np.ndarray]:
+    path = out / "goal_images.npz"
+    settings = json.dumps({"env": config_to_dict(cfg.env), "goals": goals}, sort_keys=True)
+    if path.exists():
+        saved = np.load(path)
+        if str(saved["settings"]) != settings:
+            raise ValueError(f"{path} holds the goal images of other settings; use another --out")
+        return {g: saved[g] for g in goals}
+    images = goal_images(env, goals)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, settings=np.array(settings), **images)
+    return images
+
+
+def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
+    if not cfg.runs:
+        raise ValueError("--runs=DIR[,DIR...] is required: training folders with snapshots/")
+    runs = [Path(r) for r in cfg.runs]
+    for run in runs:
+        if not snapshot_steps(run):
+            raise ValueError(f"{run} holds no snapshots/step_<k>.pt (train with --train.snapshots=500,1000,...)")
+    goals = list(cfg.eval.goals) or list(PAPER_GOALS)
+    for g in goals:
+        get_goal(g)
+    unknown = [b for b in cfg.baselines if b not in BASELINES]
+    if unknown:
+        raise ValueError(f"--baselines: unknown {unknown}; choose from {list(BASELINES)}")
+    if cfg.eval.trials < 1 or cfg.eval.max_folds < 1:
+        raise ValueError(f"trials and max_folds must be >= 1, got {cfg.eval.trials} and {cfg.eval.max_folds}")
+    return runs, goals
+
+
+def run_learning_curve(cfg: CurveConfig) -> list[dict]:
+    runs, goals = _validate(cfg)
+    out = Path(cfg.out)
+    env = eval_env(cfg.env, cfg.eval)
+    try:
+        images = _goal_images(env, cfg, goals, out)
+        eval_cfg = EvalConfig(**{**config_to_dict(cfg.eval), "goals": tuple(goals)})
+
+        def evaluate(name, make):
+            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images)[name]
+
+        grid = None
+        for run in runs:
+            for step, path in snapshot_steps(run).items():
+                if cfg.steps and step not in cfg.steps:
+                    continue
+                result_path = out / run.name / f"step_{step}.json"
+                if result_path.exists():
+                    continue
+                q = load_q(path)
+                if q.geometry.resolution != cfg.env.resolution:
+                    raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
+                grid = q.grid
+                method = "scaled" if q.scaled else "noscale"
+                res = evaluate(f"{method} step {step}", lambda goal, q=q: GreedyFoldPolicy(q))
+                ranks = {g: oracle_rank(q, env, g, images[g]) for g in goals}
+                _write_json(result_path, {"run": str(run), "method": method, "step": step, "trials": cfg.eval.trials,
+                                          "successes": _counts(res), "diagnostic": ranks})
+        for name in cfg.baselines:
+            result_path = out / "baselines" / f"{name}.json"
+            if result_path.exists():
+                continue
+            if grid is None:
+                grid = load_q(next(iter(snapshot_steps(runs[0]).values()))).grid
+            make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, **{b: b == name for b in BASELINES})[name]
+            _write_json(result_path, {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
+    finally:
+        env.close()
+    return write_curve(out, goals)
+
+
+def _load_results(out: Path) -> tuple[list[dict], list[dict]]:
+    points = [json.loads(p.read_text()) for p in sorted(out.glob("*/step_*.json"))]
+    points.sort(key=lambda r: (r["run"], r["step"]))
+    baselines = [json.loads(p.read_text()) for p in sorted((out / "baselines").glob("*.json"))]
+    return points, baselines
+
+
+def write_curve(out: Path, goals: list[str]) -> list[dict]:
+    """``curve.csv``, ``curve.md`` and ``curve.png`` from the results under ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points, baselines = _load_results(out)
+    with open(out / "curve.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "method", "step", "goal", "successes", "trials", "oracle_rank"])
+        for r in points:
+            for g in goals:
+                w.writerow([r["run"], r["method"], r["step"], g, r["successes"].get(g, ""), r["trials"],
+                            f"{r['diagnostic'][g]['oracle_rank']:.4f}"])
+        for b in baselines:
+            for g in goals:
+                w.writerow(["", b["method"], "", g, b["successes"].get(g, ""), b["trials"], ""])
+    lines = ["| run | step | " + " | ".join(goals) + " | all | oracle fold's rank (median) |",
+             "|---|---|" + "---|" * (len(goals) + 2)]
+    for r in points:
+        total = sum(r["successes"].get(g, 0) for g in goals)
+        rank = np.median([r["diagnostic"][g]["oracle_rank"] for g in goals])
+        lines.append(f"| {r['method']} ({Path(r['run']).name}) | {r['step']} | "
+                     + " | ".join(f"{r['successes'].get(g, 0)}/{r['trials']}" for g in goals)
+                     + f" | {total}/{r['trials'] * len(goals)} | {rank:.3f} |")
+    for b in baselines:
+        total = sum(b["successes"].get(g, 0) for g in goals)
+        lines.append(f"| {b['method']} | - | " + " | ".join(f"{b['successes'].get(g, 0)}/{b['trials']}" for g in goals)
+                     + f" | {total}/{b['trials'] * len(goals)} | - |")
+    (out / "curve.md").write_text("\n".join(lines) + "\n")
+
+    fig, (ax, ax_rank) = plt.subplots(1, 2, figsize=(10, 3.8))
+    by_run: dict[str, list[dict]] = {}
+    for r in points:
+        by_run.setdefault(r["run"], []).append(r)
+    for run, rs in by_run.items():
+        steps = [r["step"] for r in rs]
+        label = f"{rs[0]['method']} ({Path(run).name})"
+        ax.plot(steps, [sum(r["successes"].get(g, 0) for g in goals) for r in rs], "o-", label=label)
+        ax_rank.plot(steps, [np.median([r["diagnostic"][g]["oracle_rank"] for g in goals]) for r in rs], "o-", label=label)
+    for b, style in zip(baselines, ("--", ":", "-.")):
+        ax.axhline(sum(b["successes"].get(g, 0) for g in goals), ls=style, color="grey", label=b["method"])
+    trials = (points or baselines or [{"trials": 1}])[0]["trials"]
+    ax.set_ylim(-0.5, trials * len(goals) + 0.5)
+    ax.set_xscale("log")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel(f"successes of {trials * len(goals)} ({len(goals)} goals x {trials} trials)")
+    ax.legend(fontsize=7)
+    ax_rank.set_xscale("log")
+    ax_rank.set_ylim(0, 1)
+    ax_rank.set_xlabel("training steps")
+    ax_rank.set_ylabel("grid oracle's first fold: share of choices Q ranks above it\n(median over goals; 0 = greedy)")
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=110)
+    plt.close(fig)
+    return points

@@ -1,0 +1,72 @@
+import json
+import os
+
+import cv2
+import pytest
+
+from foldrl.collection import collect
+from foldrl.config import parse_config
+from foldrl.learning_curve import CurveConfig, run_learning_curve, snapshot_steps
+from foldrl.pipeline import EvalConfig
+from foldrl.settings import COLLECT_PRESETS, CollectConfig, EnvConfig
+from foldrl.training import TrainConfig, load_q, train
+
+os.environ["WANDB_MODE"] = "disabled"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("curve")
+    cfg = parse_config(CollectConfig(), ["--preset=cpu", "--env.resolution=32", f"--out={root / 'ds'}", "--size=40",
+                                         "--progress=false", "--sheet_transitions=0"], COLLECT_PRESETS)
+    collect(cfg)
+    run = root / "scaled"
+    result = train(TrainConfig(dataset=str(root / "ds"), out=str(run), steps=6, snapshots=(2, 4, 6), checkpoint_every=3,
+                               progress=False, early_stop_loss=0.0))
+    return root, run, result
+
+
+def test_training_keeps_its_snapshots_and_the_paper_rule_step(trained):
+    root, run, result = trained
+    assert sorted(snapshot_steps(run)) == [2, 4, 6]
+    q = load_q(snapshot_steps(run)[4])
+    assert q.geometry.resolution == 32 and q.scaled
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["steps"] == 6 and "paper_stop_step" in summary and summary["compute"] in ("fp32", "bf16")
+
+
+def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
+    root, run, _ = trained
+    out = root / "lc"
+    cfg = CurveConfig(runs=(str(run),), env=EnvConfig(backend="ideal", resolution=32),
+                      eval=EvalConfig(trials=1, max_folds=1, goals=("triangle",), seed=1, progress=False),
+                      baselines=("grid_oracle",), steps=(2, 6), out=str(out))
+    points = run_learning_curve(cfg)
+    assert [p["step"] for p in points] == [2, 6]
+    for p in points:
+        diag = p["diagnostic"]["triangle"]
+        assert 0.0 <= diag["oracle_rank"] <= 1.0 and diag["greedy_q"] >= diag["oracle_q"] - 1e-6
+    grid_oracle = json.loads((out / "baselines" / "grid_oracle.json").read_text())
+    assert grid_oracle["successes"] == {"triangle": 1}
+    assert "| scaled (scaled) | 6 | " in (out / "curve.md").read_text()
+    assert cv2.imread(str(out / "curve.png")) is not None
+    stamp = (out / "scaled" / "step_2.json").stat().st_mtime_ns
+    # the same command again evaluates nothing; another step list only adds the new snapshot
+    run_learning_curve(cfg)
+    assert (out / "scaled" / "step_2.json").stat().st_mtime_ns == stamp
+    points = run_learning_curve(CurveConfig(**{**cfg.__dict__, "steps": ()}))
+    assert [p["step"] for p in points] == [2, 4, 6]
+    # goal images of other settings are refused, naming the file
+    with pytest.raises(ValueError, match="goal_images.npz holds the goal images of other settings"):
+        run_learning_curve(CurveConfig(**{**cfg.__dict__, "env": EnvConfig(backend="ideal", resolution=32, towel_size=0.28)}))
+
+
+def test_the_learning_curve_names_bad_settings(trained, tmp_path):
+    root, run, _ = trained
+    with pytest.raises(ValueError, match="holds no snapshots"):
+        run_learning_curve(CurveConfig(runs=(str(tmp_path),), out=str(tmp_path / "o")))
+    with pytest.raises(ValueError, match="unknown goal 'triangel'"):
+        run_learning_curve(CurveConfig(runs=(str(run),), eval=EvalConfig(goals=("triangel",)), out=str(tmp_path / "o")))
+    with pytest.raises(ValueError, match="--runs=DIR"):
+        run_learning_curve(CurveConfig(out=str(tmp_path / "o")))
+    assert not (tmp_path / "o").exists()  # nothing written before the settings are checked
