@@ -11,7 +11,8 @@ goal costs real folds), refused when the env settings differ.
 Beside the trials, each snapshot gets a diagnostic that costs no fold: on the exact flat start, where
 its Q ranks the grid oracle's first fold (the goal's program snapped to the policy's own grid) among
 every bin and fabric pixel (``oracle_rank``: the fraction of choices it values higher; 0 means the
-greedy policy would make the oracle's fold).
+greedy policy would make the oracle's fold), and a picture of its Q-maps at that fold and at its own
+greedy fold (``<out>/<run>/qmaps_step_<k>.png``).
 
 Outputs: ``curve.csv`` (one row per run, step and goal), ``curve.md`` and ``curve.png``.
 """
@@ -28,6 +29,7 @@ import torch
 
 from envs import ResetMode, reset_request
 from envs.goals import PAPER_GOALS, get_goal
+from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.config import config_to_dict
 from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
@@ -65,9 +67,12 @@ def snapshot_steps(run: Path) -> dict[int, Path]:
     return dict(sorted(found.items()))
 
 
-def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> dict:
+def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dict, np.ndarray]:
     """Where ``q`` ranks the grid oracle's first fold of ``goal`` on the exact flat start: its Q, the
-    greedy Q, and the fraction of valid (bin, pixel) choices valued above it."""
+    greedy Q, and the fraction of valid (bin, pixel) choices valued above it; and a picture row: the
+    start with the oracle's fold, Q over the oracle's bin, Q over the greedy bin with its fold, the goal."""
+    from foldrl.reporting import heatmap_overlay
+
     td = env.reset(reset_request(ResetMode.FLAT, goal_pixels))
     oracle = OracleProgramPolicy(env, goal, q.grid)(td.clone())["action"]
     rot, scale, row, col, _ = q.geometry.bins_of(oracle[None])
@@ -76,13 +81,30 @@ def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> dict:
         greedy = GreedyFoldPolicy(q)(td.clone())
     values = torch.cat([m[v] for m, v in zip(q_maps, valid)])
     value = float(q_maps[int(scale)][0, int(rot), int(row), int(col)])
+    g_rot, g_scale = int(greedy["rotation_index"]), int(greedy["scale_index"])
+    pixels = td["pixels"].numpy()
+
+    def bin_map(r: int, j: int) -> np.ndarray:
+        chosen = torch.where(valid[j][:1, r : r + 1], q_maps[j][:1, r : r + 1], torch.nan)
+        return q.geometry.unwarp(chosen, torch.tensor([r]), j)[0, 0].numpy()
+
+    def arrow(image, action):
+        return draw_fold_arrow(upscale(image), env.camera, *[float(v) for v in action.tolist()])
+
+    row_images = [arrow(pixels, oracle), arrow(heatmap_overlay(pixels, bin_map(int(rot), int(scale))), oracle),
+                  arrow(heatmap_overlay(pixels, bin_map(g_rot, g_scale)), greedy["action"]), upscale(goal_pixels)]
     return {
         "oracle_q": value,
         "greedy_q": float(greedy["q_value"]),
         "oracle_rank": float((values > value).float().mean()),
         "oracle_bin": [int(rot), int(scale)],
-        "greedy_bin": [int(greedy["rotation_index"]), int(greedy["scale_index"])],
-    }
+        "greedy_bin": [g_rot, g_scale],
+    }, row_images
+
+
+def _fold_text(grid, rot_scale) -> str:
+    r, j = rot_scale
+    return f"{360.0 * r / grid.rotations:g} deg, {100 * float(grid.distances[j]):.1f} cm"
 
 
 def _counts(res: dict[str, GoalEvaluation]) -> dict[str, int]:
@@ -153,7 +175,14 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                 grid = q.grid
                 method = "scaled" if q.scaled else "noscale"
                 res = evaluate(f"{method} step {step}", lambda goal, q=q: GreedyFoldPolicy(q))
-                ranks = {g: oracle_rank(q, env, g, images[g]) for g in goals}
+                ranks, rows, titles = {}, [], []
+                for g in goals:
+                    ranks[g], pictures = oracle_rank(q, env, g, images[g])
+                    rows += pictures
+                    titles += [f"{g}: start, grid oracle's fold", f"Q at {_fold_text(q.grid, ranks[g]['oracle_bin'])} "
+                               f"(rank {ranks[g]['oracle_rank']:.3f})", f"Q at greedy {_fold_text(q.grid, ranks[g]['greedy_bin'])}",
+                               "goal"]
+                save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
                 _write_json(result_path, {"run": str(run), "method": method, "step": step, "trials": cfg.eval.trials,
                                           "successes": _counts(res), "diagnostic": ranks})
         for name in cfg.baselines:
@@ -221,6 +250,7 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
         ax.axhline(sum(b["successes"].get(g, 0) for g in goals), ls=style, color="grey", label=b["method"])
     trials = (points or baselines or [{"trials": 1}])[0]["trials"]
     ax.set_ylim(-0.5, trials * len(goals) + 0.5)
+    ax.yaxis.get_major_locator().set_params(integer=True)
     ax.set_xscale("log")
     ax.set_xlabel("training steps")
     ax.set_ylabel(f"successes of {trials * len(goals)} ({len(goals)} goals x {trials} trials)")
@@ -228,7 +258,8 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
     ax_rank.set_xscale("log")
     ax_rank.set_ylim(0, 1)
     ax_rank.set_xlabel("training steps")
-    ax_rank.set_ylabel("grid oracle's first fold: share of choices Q ranks above it\n(median over goals; 0 = greedy)")
+    ax_rank.set_ylabel("share of choices Q ranks above\nthe grid oracle's fold (median over goals)")
+    ax_rank.set_title("0: the greedy policy makes the grid oracle's first fold", fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "curve.png", dpi=110)
     plt.close(fig)

@@ -50,6 +50,7 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     assert grid_oracle["successes"] == {"triangle": 1}
     assert "| scaled (scaled) | 6 | " in (out / "curve.md").read_text()
     assert cv2.imread(str(out / "curve.png")) is not None
+    assert cv2.imread(str(out / "scaled" / "qmaps_step_6.png")) is not None
     stamp = (out / "scaled" / "step_2.json").stat().st_mtime_ns
     # the same command again evaluates nothing; another step list only adds the new snapshot
     run_learning_curve(cfg)
