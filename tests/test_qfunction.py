@@ -58,7 +58,7 @@ def test_a_canvas_padded_further_gives_the_same_values_on_its_own_pixels():
 
 def test_the_8x3_bins_of_the_16x5_grid_give_the_8x3_maps_and_the_new_bins_decode_to_their_folds(env):
     """An 8x3-trained network on the 16x5 test-time grid: every second rotation and the scales 2, 1, 0.5
-    give exactly the training grid's maps; the new bins are 22.5 deg turns and 8.67 / 19.5 cm folds,
+    give the training grid's maps (to float rounding); the new bins are 22.5 deg turns and 8.67 / 19.5 cm folds,
     which the env executes."""
     res = env.camera.resolution
     q8 = PixelQ(FoldFCN(), TRAIN_GRID, res)
@@ -71,7 +71,9 @@ def test_the_8x3_bins_of_the_16x5_grid_give_the_8x3_maps_and_the_new_bins_decode
         maps16, valid16 = q16.all_maps(x, mask)
     for j8, j16 in enumerate((0, 2, 4)):  # scales 2, 1, 0.5
         assert q16.geometry.canvas(j16) == q8.geometry.canvas(j8)
-        torch.testing.assert_close(maps16[j16][:, ::2], maps8[j8], rtol=0, atol=0)
+        # the same canvases through the same network; only the batch size differs (16 rotations against 8),
+        # which can change the convolution kernels' summation order
+        torch.testing.assert_close(maps16[j16][:, ::2], maps8[j8], rtol=1e-5, atol=1e-6)
         assert torch.equal(valid16[j16][:, ::2], valid8[j8])
     geo = q16.geometry
     centre = torch.tensor([geo.canvas(1) // 2]), torch.tensor([geo.canvas(3) // 2])
