@@ -1,6 +1,7 @@
 """Evaluate a trained checkpoint (any grid, any backend) under the protocol, with optional baselines.
 
-    python recipes/evaluate.py --checkpoint=runs/dqn_scaled_ideal_64px/train/checkpoint.pt
+    python recipes/evaluate.py --checkpoint=runs/dqn_scaled_ideal_64px/train/checkpoint.pt   # at the checkpoint's resolution
+    python recipes/evaluate.py --checkpoint=pretrained/sapien_64px/scaled/checkpoint.pt --env.backend=sapien --eval.max_folds=4
     python recipes/evaluate.py --checkpoint=... --grid.rotations=16 --grid.scales=2,1.5,1,0.667,0.5
     python recipes/evaluate.py --checkpoint=... --eval.baselines=false --out=runs/eval16x5
 """
@@ -21,7 +22,7 @@ from foldrl.training import load_q
 @dataclass
 class EvaluateConfig:
     checkpoint: str = ""
-    env: EnvConfig = field(default_factory=EnvConfig)  # resolution must match the checkpoint's
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
     grid: GridConfig = field(default_factory=GridConfig)  # the grid to act on (test-time bins)
     centre_bias: float = 4.0  # of the random baseline
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -34,6 +35,8 @@ def main(argv=None) -> int:
         if not cfg.checkpoint:
             raise ConfigError("--checkpoint=PATH is required")
         q = load_q(cfg.checkpoint).with_grid(cfg.grid.make())
+        if cfg.env.resolution == 0:
+            cfg.env.resolution = q.geometry.resolution
         if q.geometry.resolution != cfg.env.resolution:
             raise ConfigError(
                 f"the checkpoint was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}"

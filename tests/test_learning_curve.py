@@ -1,5 +1,8 @@
 import json
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import pytest
@@ -71,3 +74,17 @@ def test_the_learning_curve_names_bad_settings(trained, tmp_path):
     with pytest.raises(ValueError, match="--runs=DIR"):
         run_learning_curve(CurveConfig(out=str(tmp_path / "o")))
     assert not (tmp_path / "o").exists()  # nothing written before the settings are checked
+
+
+def test_evaluate_recipe_takes_the_resolution_from_the_checkpoint(trained, tmp_path):
+    root, run, _ = trained
+    args = [sys.executable, "recipes/evaluate.py", f"--checkpoint={run / 'checkpoint.pt'}", "--eval.trials=1",
+            "--eval.max_folds=1", "--eval.goals=triangle", "--eval.progress=false", f"--out={tmp_path / 'ev'}"]
+    repo = Path(__file__).resolve().parents[1]
+    res = subprocess.run(args, cwd=repo, capture_output=True, text=True, timeout=300, env={**os.environ, "WANDB_MODE": "disabled"})
+    assert res.returncode == 0, res.stderr
+    table = (tmp_path / "ev" / "results.md").read_text()
+    assert "at 32 px" in table and "| goal | scaled 8x3 | random | oracle | grid_oracle |" in table, table
+    bad = subprocess.run([*args, "--env.resolution=64"], cwd=repo, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "WANDB_MODE": "disabled"})
+    assert bad.returncode == 2 and "trained at 32 px; set --env.resolution=32" in bad.stderr
