@@ -29,7 +29,7 @@ from torchrl.objectives import HardUpdate
 from tqdm.auto import tqdm
 
 from foldrl.action_grid import ActionGrid
-from foldrl.compute import ComputePath, choose_compute
+from foldrl.compute import COMPUTE_CHOICES, ComputePath, choose_compute
 from foldrl.config import config_to_dict
 from foldrl.dataset import FoldDataset
 from foldrl.models import FoldFCN, upgrade_state_dict
@@ -109,6 +109,8 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
             f"steps, batch_size, target_update and checkpoint_every must be >= 1, got {cfg.steps}, {cfg.batch_size}, "
             f"{cfg.target_update}, {cfg.checkpoint_every}"
         )
+    if cfg.compute not in COMPUTE_CHOICES:
+        raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {cfg.compute!r}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     dataset = FoldDataset.open(cfg.dataset)

@@ -226,5 +226,8 @@ def test_checkpoints_from_before_the_fcn_was_a_tensordict_module_still_load_and_
 def test_training_refuses_bad_settings(dataset, tmp_path):
     with pytest.raises(ValueError, match="unknown method 'fancy'"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "x"), method="fancy", steps=1, progress=False))
+    with pytest.raises(ValueError, match="compute must be one of .*got 'fp16'"):
+        train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "z"), compute="fp16", steps=1, progress=False))
+    assert not (tmp_path / "z").exists()
     with pytest.raises(FileNotFoundError, match="no fold dataset"):
         train(TrainConfig(dataset=str(tmp_path / "nothing"), out=str(tmp_path / "y"), steps=1, progress=False))
