@@ -208,6 +208,7 @@ def _load_results(out: Path) -> tuple[list[dict], list[dict]]:
 def write_curve(out: Path, goals: list[str]) -> list[dict]:
     """``curve.csv``, ``curve.md`` and ``curve.png`` from the results under ``out``."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -248,14 +249,18 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
         ax_rank.plot(steps, [np.median([r["diagnostic"][g]["oracle_rank"] for g in goals]) for r in rs], "o-", label=label)
     for b, style in zip(baselines, ("--", ":", "-.")):
         ax.axhline(sum(b["successes"].get(g, 0) for g in goals), ls=style, color="grey", label=b["method"])
+    steps = sorted({r["step"] for r in points})
+    for axis in (ax, ax_rank):
+        axis.set_xscale("log")
+        if steps:
+            axis.set_xticks(steps, [str(k) for k in steps])
+            axis.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     trials = (points or baselines or [{"trials": 1}])[0]["trials"]
     ax.set_ylim(-0.5, trials * len(goals) + 0.5)
     ax.yaxis.get_major_locator().set_params(integer=True)
-    ax.set_xscale("log")
     ax.set_xlabel("training steps")
     ax.set_ylabel(f"successes of {trials * len(goals)} ({len(goals)} goals x {trials} trials)")
     ax.legend(fontsize=7)
-    ax_rank.set_xscale("log")
     ax_rank.set_ylim(0, 1)
     ax_rank.set_xlabel("training steps")
     ax_rank.set_ylabel("share of choices Q ranks above\nthe grid oracle's fold (median over goals)")
