@@ -118,14 +118,27 @@ def _write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
-def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str, np.ndarray]:
+def _saved_goal_images(cfg: CurveConfig, goals: list[str], out: Path) -> dict[str, np.ndarray] | None:
+    """The goal images kept under ``out`` (None if none yet); an error if they belong to other settings."""
     path = out / "goal_images.npz"
-    settings = json.dumps({"env": config_to_dict(cfg.env), "goals": goals}, sort_keys=True)
-    if path.exists():
-        saved = np.load(path)
-        if str(saved["settings"]) != settings:
-            raise ValueError(f"{path} holds the goal images of other settings; use another --out")
-        return {g: saved[g] for g in goals}
+    if not path.exists():
+        return None
+    saved = np.load(path)
+    if str(saved["settings"]) != _goal_settings(cfg, goals):
+        raise ValueError(f"{path} holds the goal images of other settings; use another --out")
+    return {g: saved[g] for g in goals}
+
+
+def _goal_settings(cfg: CurveConfig, goals: list[str]) -> str:
+    return json.dumps({"env": config_to_dict(cfg.env), "goals": goals}, sort_keys=True)
+
+
+def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str, np.ndarray]:
+    saved = _saved_goal_images(cfg, goals, out)
+    if saved is not None:
+        return saved
+    settings = _goal_settings(cfg, goals)
+    path = out / "goal_images.npz"
     images = goal_images(env, goals)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, settings=np.array(settings), **images)
@@ -153,6 +166,14 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
 def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     runs, goals = _validate(cfg)
     out = Path(cfg.out)
+    # what is still to evaluate, found before the env starts (on the physical backend a start and the
+    # goal images cost real time): nothing new only redraws the curve
+    snapshots = [(run, step, path) for run in runs for step, path in snapshot_steps(run).items()
+                 if (not cfg.steps or step in cfg.steps) and not (out / run.name / f"step_{step}.json").exists()]
+    baselines = [name for name in cfg.baselines if not (out / "baselines" / f"{name}.json").exists()]
+    if not snapshots and not baselines:
+        _saved_goal_images(cfg, goals, out)  # other settings are refused here too
+        return write_curve(out, goals)
     env = eval_env(cfg.env, cfg.eval)
     try:
         images = _goal_images(env, cfg, goals, out)
@@ -162,37 +183,30 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
             return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images)[name]
 
         grid = None
-        for run in runs:
-            for step, path in snapshot_steps(run).items():
-                if cfg.steps and step not in cfg.steps:
-                    continue
-                result_path = out / run.name / f"step_{step}.json"
-                if result_path.exists():
-                    continue
-                q = load_q(path)
-                if q.geometry.resolution != cfg.env.resolution:
-                    raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
-                grid = q.grid
-                method = "scaled" if q.scaled else "noscale"
-                res = evaluate(f"{method} step {step}", lambda goal, q=q: GreedyFoldPolicy(q))
-                ranks, rows, titles = {}, [], []
-                for g in goals:
-                    ranks[g], pictures = oracle_rank(q, env, g, images[g])
-                    rows += pictures
-                    titles += [f"{g}: start, grid oracle's fold", f"Q at {_fold_text(q.grid, ranks[g]['oracle_bin'])} "
-                               f"(rank {ranks[g]['oracle_rank']:.3f})", f"Q at greedy {_fold_text(q.grid, ranks[g]['greedy_bin'])}",
-                               "goal"]
-                save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
-                _write_json(result_path, {"run": str(run), "method": method, "step": step, "trials": cfg.eval.trials,
-                                          "successes": _counts(res), "diagnostic": ranks})
-        for name in cfg.baselines:
-            result_path = out / "baselines" / f"{name}.json"
-            if result_path.exists():
-                continue
+        for run, step, path in snapshots:
+            q = load_q(path)
+            if q.geometry.resolution != cfg.env.resolution:
+                raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
+            grid = q.grid
+            method = "scaled" if q.scaled else "noscale"
+            res = evaluate(f"{method} step {step}", lambda goal, q=q: GreedyFoldPolicy(q))
+            ranks, rows, titles = {}, [], []
+            for g in goals:
+                ranks[g], pictures = oracle_rank(q, env, g, images[g])
+                rows += pictures
+                titles += [f"{g}: start, grid oracle's fold", f"Q at {_fold_text(q.grid, ranks[g]['oracle_bin'])} "
+                           f"(rank {ranks[g]['oracle_rank']:.3f})", f"Q at greedy {_fold_text(q.grid, ranks[g]['greedy_bin'])}",
+                           "goal"]
+            save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
+            _write_json(out / run.name / f"step_{step}.json", {"run": str(run), "method": method, "step": step,
+                                                               "trials": cfg.eval.trials, "successes": _counts(res),
+                                                               "diagnostic": ranks})
+        for name in baselines:
             if grid is None:
                 grid = load_q(next(iter(snapshot_steps(runs[0]).values()))).grid
             make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, **{b: b == name for b in BASELINES})[name]
-            _write_json(result_path, {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
+            _write_json(out / "baselines" / f"{name}.json",
+                        {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
     finally:
         env.close()
     return write_curve(out, goals)
