@@ -12,7 +12,10 @@ Beside the trials, each snapshot gets a diagnostic that costs no fold: on the ex
 its Q ranks the grid oracle's first fold (the goal's program snapped to the policy's own grid) among
 every bin and fabric pixel (``oracle_rank``: the fraction of choices it values higher; 0 means the
 greedy policy would make the oracle's fold), and a picture of its Q-maps at that fold and at its own
-greedy fold (``<out>/<run>/qmaps_step_<k>.png``).
+greedy fold (``<out>/<run>/qmaps_step_<k>.png``). A second one, ``goal_discrimination``, reads the
+training data: over fixed dataset transitions, the greedy Q for the goal the taken fold made against
+the greedy Q for another dataset observation as the goal (nearly one fold never makes a random
+observation, so a Q that tells goals apart keeps the second far below the first).
 
 Outputs: ``curve.csv`` (one row per run, step and goal), ``curve.md`` and ``curve.png``.
 """
@@ -38,7 +41,7 @@ from foldrl.qfunction import PixelQ
 from foldrl.settings import EnvConfig
 from foldrl.training import load_q
 
-__all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "snapshot_steps"]
+__all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
 
 
 @dataclass
@@ -102,6 +105,34 @@ def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dic
     }, row_images
 
 
+def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 20, seed: int = 0) -> dict:
+    """Over ``n`` fixed usable transitions of the dataset (chosen by ``seed``): the mean of the greedy
+    Q with the goal the taken fold made (``max_q_reached``), of Q at the taken fold with that goal
+    (``q_taken_reached``) and of the greedy Q with another, random dataset observation as the goal
+    (``max_q_random``); and ``overrated``, the share of transitions whose random-goal greedy Q is at
+    least its reached-goal greedy Q."""
+    from foldrl.dataset import FoldDataset
+    from foldrl.qfunction import observation_input
+
+    dataset = FoldDataset.open(dataset_path)
+    usable = dataset.usable()
+    gen = torch.Generator().manual_seed(seed)
+    pick = usable[torch.randperm(len(usable), generator=gen)[:n]]
+    other = usable[torch.randint(len(usable), (len(pick),), generator=gen)]
+    td = dataset.storage[pick].clone()
+    random_goals = dataset.storage[other]["pixels"]
+    with q.evaluating():
+        td.set("goal_pixels", td["next", "pixels"])
+        reached, _ = q.greedy(td)
+        rot, scale, row, col, _ = q.geometry.bins_of(td["action"])
+        taken = q.values_at(observation_input(td["pixels"], td["goal_pixels"]), rot, scale, row, col)
+        td.set("goal_pixels", random_goals)
+        random, _ = q.greedy(td)
+    return {"transitions": len(pick), "max_q_reached": float(reached.value.mean()),
+            "q_taken_reached": float(taken.mean()), "max_q_random": float(random.value.mean()),
+            "overrated": float((random.value >= reached.value).float().mean())}
+
+
 def _fold_text(grid, rot_scale) -> str:
     r, j = rot_scale
     return f"{360.0 * r / grid.rotations:g} deg, {100 * float(grid.distances[j]):.1f} cm"
@@ -145,6 +176,11 @@ def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str
     return images
 
 
+def _dataset_of(snapshot: Path) -> str:
+    """The dataset a snapshot was trained on, as its checkpoint records it."""
+    return torch.load(snapshot, map_location="cpu", weights_only=False)["meta"]["dataset"]
+
+
 def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
     if not cfg.runs:
         raise ValueError("--runs=DIR[,DIR...] is required: training folders with snapshots/")
@@ -168,8 +204,13 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     out = Path(cfg.out)
     # what is still to evaluate, found before the env starts (on the physical backend a start and the
     # goal images cost real time): nothing new only redraws the curve
-    snapshots = [(run, step, path) for run in runs for step, path in snapshot_steps(run).items()
-                 if (not cfg.steps or step in cfg.steps) and not (out / run.name / f"step_{step}.json").exists()]
+    chosen = [(run, step, path) for run in runs for step, path in snapshot_steps(run).items() if not cfg.steps or step in cfg.steps]
+    for run, step, path in chosen:  # the data-side diagnostic costs no fold: added to results that lack it
+        result = out / run.name / f"step_{step}.json"
+        if result.exists() and "goal_discrimination" not in (saved := json.loads(result.read_text())):
+            q = load_q(path)
+            _write_json(result, {**saved, "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
+    snapshots = [(run, step, path) for run, step, path in chosen if not (out / run.name / f"step_{step}.json").exists()]
     baselines = [name for name in cfg.baselines if not (out / "baselines" / f"{name}.json").exists()]
     if not snapshots and not baselines:
         _saved_goal_images(cfg, goals, out)  # other settings are refused here too
@@ -200,7 +241,8 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
             save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
             _write_json(out / run.name / f"step_{step}.json", {"run": str(run), "method": method, "step": step,
                                                                "trials": cfg.eval.trials, "successes": _counts(res),
-                                                               "diagnostic": ranks})
+                                                               "diagnostic": ranks,
+                                                               "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
         for name in baselines:
             if grid is None:
                 grid = load_q(next(iter(snapshot_steps(runs[0]).values()))).grid
@@ -217,6 +259,11 @@ def _load_results(out: Path) -> tuple[list[dict], list[dict]]:
     points.sort(key=lambda r: (r["run"], r["step"]))
     baselines = [json.loads(p.read_text()) for p in sorted((out / "baselines").glob("*.json"))]
     return points, baselines
+
+
+def _discrimination_text(point: dict) -> str:
+    d = point.get("goal_discrimination")
+    return "-" if d is None else f"{d['max_q_reached']:.2f} / {d['max_q_random']:.2f}"
 
 
 def write_curve(out: Path, goals: list[str]) -> list[dict]:
@@ -238,18 +285,18 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
         for b in baselines:
             for g in goals:
                 w.writerow(["", b["method"], "", g, b["successes"].get(g, ""), b["trials"], ""])
-    lines = ["| run | step | " + " | ".join(goals) + " | all | oracle fold's rank (median) |",
-             "|---|---|" + "---|" * (len(goals) + 2)]
+    lines = ["| run | step | " + " | ".join(goals) + " | all | oracle fold's rank (median) | greedy Q: made goal / random goal |",
+             "|---|---|" + "---|" * (len(goals) + 3)]
     for r in points:
         total = sum(r["successes"].get(g, 0) for g in goals)
         rank = np.median([r["diagnostic"][g]["oracle_rank"] for g in goals])
         lines.append(f"| {r['method']} ({Path(r['run']).name}) | {r['step']} | "
                      + " | ".join(f"{r['successes'].get(g, 0)}/{r['trials']}" for g in goals)
-                     + f" | {total}/{r['trials'] * len(goals)} | {rank:.3f} |")
+                     + f" | {total}/{r['trials'] * len(goals)} | {rank:.3f} | {_discrimination_text(r)} |")
     for b in baselines:
         total = sum(b["successes"].get(g, 0) for g in goals)
         lines.append(f"| {b['method']} | - | " + " | ".join(f"{b['successes'].get(g, 0)}/{b['trials']}" for g in goals)
-                     + f" | {total}/{b['trials'] * len(goals)} | - |")
+                     + f" | {total}/{b['trials'] * len(goals)} | - | - |")
     (out / "curve.md").write_text("\n".join(lines) + "\n")
 
     fig, (ax, ax_rank) = plt.subplots(1, 2, figsize=(10, 3.8))

@@ -145,6 +145,11 @@ class PixelQ(TensorDictModuleBase):
             return self._run(self.geometry.warp(x, rot, scale))[:, 0]
         return self._run(self.geometry.warp(x, rot, 0))[:, scale]
 
+    def pick_mask(self, mask: torch.Tensor, rot: torch.Tensor, scale: int) -> torch.Tensor:
+        """Fabric masks ``[B, R, R]`` -> the pickable pixels ``[B, S, S]`` of bins (rot[b], scale)'s canvases."""
+        m = mask.float().reshape(-1, 1, *mask.shape[-2:])
+        return self.geometry.warp(m, rot, scale if self.scaled else 0, "nearest", "zeros")[:, 0] > 0.5
+
     def all_maps(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Q-maps and valid-pick masks of every bin: per scale ``[B, n_rot, S_j, S_j]``."""
         b = x.shape[0]

@@ -54,6 +54,7 @@ class TrainConfig:
     gamma: float = 0.5
     her_ratio: float = 0.5
     target_update: int = 200
+    cql_weight: float = 0.0  # weight of the discrete CQL term on goal-reaching samples (0: the paper's plain DQN)
     early_stop_loss: float = 0.05
     early_stop_window: int = 500
     augment_rotation_deg: float = 3.0
@@ -109,6 +110,8 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
             f"steps, batch_size, target_update and checkpoint_every must be >= 1, got {cfg.steps}, {cfg.batch_size}, "
             f"{cfg.target_update}, {cfg.checkpoint_every}"
         )
+    if not cfg.cql_weight >= 0:
+        raise ValueError(f"cql_weight must be >= 0, got {cfg.cql_weight!r}")
     if cfg.compute not in COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {cfg.compute!r}")
     if cfg.threads:
@@ -131,7 +134,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         compute = choose_compute(cfg.compute)
     torch.manual_seed(cfg.seed)
     q = build_q(cfg.method, grid, resolution, fast=compute.fast)
-    loss_module = FoldDQNLoss(q, gamma=cfg.gamma)
+    loss_module = FoldDQNLoss(q, gamma=cfg.gamma, cql_weight=cfg.cql_weight)
     updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
     optimiser = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     her = HindsightGoals(dataset.storage, ratio=cfg.her_ratio, seed=cfg.seed + 1)
@@ -206,7 +209,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
             updater.step()
             step += 1
             metrics = metrics.detach()
-            value = float(metrics["loss"])
+            value = float(metrics["td_loss"])  # the paper's early-stop rule reads the TD loss
             recent.append(value)
             losses_csv.write(f"{step},{value:.6g},{float(metrics['q_taken']):.6g},{float(metrics['target']):.6g},{float(metrics['used']):.3g}\n")
             if step % 10 == 0:

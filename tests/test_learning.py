@@ -117,6 +117,42 @@ def test_terminal_samples_skip_the_greedy_search_with_the_same_loss(dataset):
     assert out["target"].item() == pytest.approx(float(reference.mean()), rel=1e-6)
 
 
+@pytest.mark.parametrize("method", ["scaled", "noscale"])
+def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_value(dataset, method):
+    """cql_weight w adds w * mean over goal-reaching samples of (logsumexp over the taken bin's fabric
+    pixels and the taken pixel of Q(s, .) - Q(s, a_taken)), checked by a plain loop over the full maps;
+    the TD part stays the paper's loss; a negative weight is refused."""
+    from foldrl.training import build_q
+
+    torch.manual_seed(5)
+    q = build_q(method, TRAIN_GRID, 32, fast=False)
+    loss = FoldDQNLoss(q, gamma=0.5, cql_weight=0.7)
+    plain = FoldDQNLoss(q, gamma=0.5)
+    plain.load_state_dict(loss.state_dict())
+    rb = dataset.sampler_buffer(10)
+    rb.append_transform(HindsightGoals(dataset.storage, ratio=0.5, seed=4))
+    batch = rb.sample()
+    reached = batch["next", "terminated"].reshape(-1)
+    rot, scale, row, col, inside = q.geometry.bins_of(batch["action"])
+    use = reached & inside
+    assert 0 < int(use.sum()) < 10
+    x = observation_input(batch["pixels"], batch["goal_pixels"])
+    with q.evaluating():
+        maps, valid = q.all_maps(x, batch["fabric_mask"])
+    gaps = []
+    for b in use.nonzero().reshape(-1).tolist():
+        m, ok = maps[scale[b]][b, rot[b]], valid[scale[b]][b, rot[b]].clone()
+        ok[row[b], col[b]] = True
+        gaps.append(torch.logsumexp(m[ok], 0) - m[row[b], col[b]])
+    expected = torch.stack(gaps).mean()
+    out, ref = loss(batch), plain(batch)
+    assert out["cql_gap"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert out["td_loss"].item() == pytest.approx(ref["loss"].item(), rel=1e-6)
+    assert out["loss"].item() == pytest.approx(ref["loss"].item() + 0.7 * expected.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="cql_weight must be >= 0, got -1"):
+        FoldDQNLoss(q, cql_weight=-1.0)
+
+
 def test_augmentation_moves_images_and_pick_together():
     res = 64
     img = torch.zeros(6, res, res, 3, dtype=torch.uint8)

@@ -49,11 +49,20 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     for p in points:
         diag = p["diagnostic"]["triangle"]
         assert 0.0 <= diag["oracle_rank"] <= 1.0 and diag["greedy_q"] >= diag["oracle_q"] - 1e-6
+        disc = p["goal_discrimination"]  # the data-side diagnostic: greedy Q is at least Q at the taken pick
+        assert disc["transitions"] == 20 and disc["max_q_reached"] >= disc["q_taken_reached"] - 1e-6
+        assert 0.0 <= disc["overrated"] <= 1.0
     grid_oracle = json.loads((out / "baselines" / "grid_oracle.json").read_text())
     assert grid_oracle["successes"] == {"triangle": 1}
     assert "| scaled (scaled) | 6 | " in (out / "curve.md").read_text()
     assert cv2.imread(str(out / "curve.png")) is not None
     assert cv2.imread(str(out / "scaled" / "qmaps_step_6.png")) is not None
+    assert f"{points[1]['goal_discrimination']['max_q_reached']:.2f} / " in (out / "curve.md").read_text()
+    # a result without the data-side diagnostic gets it, without evaluating the trials again
+    saved = json.loads((out / "scaled" / "step_2.json").read_text())
+    (out / "scaled" / "step_2.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "goal_discrimination"}))
+    run_learning_curve(cfg)
+    assert json.loads((out / "scaled" / "step_2.json").read_text()) == saved
     stamp = (out / "scaled" / "step_2.json").stat().st_mtime_ns
     # the same command again evaluates nothing; another step list only adds the new snapshot
     run_learning_curve(cfg)
