@@ -105,12 +105,14 @@ def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dic
     }, row_images
 
 
-def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 20, seed: int = 0) -> dict:
+def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: int = 0, near_px: float = 2.0) -> dict:
     """Over ``n`` fixed usable transitions of the dataset (chosen by ``seed``): the mean of the greedy
     Q with the goal the taken fold made (``max_q_reached``), of Q at the taken fold with that goal
     (``q_taken_reached``) and of the greedy Q with another, random dataset observation as the goal
     (``max_q_random``); and ``overrated``, the share of transitions whose random-goal greedy Q is at
-    least its reached-goal greedy Q."""
+    least its reached-goal greedy Q; and how often the greedy fold for the goal the taken fold made is
+    that fold: the same bin (``greedy_taken_bin``), and also a pick within ``near_px`` image pixels
+    (``greedy_taken_fold``, hindsight accuracy on the training data)."""
     from foldrl.dataset import FoldDataset
     from foldrl.qfunction import observation_input
 
@@ -128,9 +130,13 @@ def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 20, seed: 
         taken = q.values_at(observation_input(td["pixels"], td["goal_pixels"]), rot, scale, row, col)
         td.set("goal_pixels", random_goals)
         random, _ = q.greedy(td)
+    same_bin = (reached.rot == rot) & (reached.scale == scale)
+    greedy_pick = q.geometry.action_of(reached.rot, reached.scale, reached.row, reached.col)[:, :2]
+    near = (greedy_pick - td["action"][:, :2]).norm(dim=1) <= near_px
     return {"transitions": len(pick), "max_q_reached": float(reached.value.mean()),
             "q_taken_reached": float(taken.mean()), "max_q_random": float(random.value.mean()),
-            "overrated": float((random.value >= reached.value).float().mean())}
+            "overrated": float((random.value >= reached.value).float().mean()),
+            "greedy_taken_bin": float(same_bin.float().mean()), "greedy_taken_fold": float((same_bin & near).float().mean())}
 
 
 def _fold_text(grid, rot_scale) -> str:
@@ -207,7 +213,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     chosen = [(run, step, path) for run in runs for step, path in snapshot_steps(run).items() if not cfg.steps or step in cfg.steps]
     for run, step, path in chosen:  # the data-side diagnostic costs no fold: added to results that lack it
         result = out / run.name / f"step_{step}.json"
-        if result.exists() and "goal_discrimination" not in (saved := json.loads(result.read_text())):
+        if result.exists() and "greedy_taken_fold" not in (saved := json.loads(result.read_text())).get("goal_discrimination", {}):
             q = load_q(path)
             _write_json(result, {**saved, "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
     snapshots = [(run, step, path) for run, step, path in chosen if not (out / run.name / f"step_{step}.json").exists()]
@@ -266,6 +272,11 @@ def _discrimination_text(point: dict) -> str:
     return "-" if d is None else f"{d['max_q_reached']:.2f} / {d['max_q_random']:.2f}"
 
 
+def _hindsight_text(point: dict) -> str:
+    d = point.get("goal_discrimination", {})
+    return "-" if "greedy_taken_fold" not in d else f"{d['greedy_taken_bin']:.2f} / {d['greedy_taken_fold']:.2f}"
+
+
 def write_curve(out: Path, goals: list[str]) -> list[dict]:
     """``curve.csv``, ``curve.md`` and ``curve.png`` from the results under ``out``."""
     import matplotlib
@@ -285,18 +296,18 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
         for b in baselines:
             for g in goals:
                 w.writerow(["", b["method"], "", g, b["successes"].get(g, ""), b["trials"], ""])
-    lines = ["| run | step | " + " | ".join(goals) + " | all | oracle fold's rank (median) | greedy Q: made goal / random goal |",
-             "|---|---|" + "---|" * (len(goals) + 3)]
+    lines = ["| run | step | " + " | ".join(goals) + " | all | oracle fold's rank (median) | greedy Q: made goal / random goal "
+             "| greedy = taken: bin / fold |", "|---|---|" + "---|" * (len(goals) + 4)]
     for r in points:
         total = sum(r["successes"].get(g, 0) for g in goals)
         rank = np.median([r["diagnostic"][g]["oracle_rank"] for g in goals])
         lines.append(f"| {r['method']} ({Path(r['run']).name}) | {r['step']} | "
                      + " | ".join(f"{r['successes'].get(g, 0)}/{r['trials']}" for g in goals)
-                     + f" | {total}/{r['trials'] * len(goals)} | {rank:.3f} | {_discrimination_text(r)} |")
+                     + f" | {total}/{r['trials'] * len(goals)} | {rank:.3f} | {_discrimination_text(r)} | {_hindsight_text(r)} |")
     for b in baselines:
         total = sum(b["successes"].get(g, 0) for g in goals)
         lines.append(f"| {b['method']} | - | " + " | ".join(f"{b['successes'].get(g, 0)}/{b['trials']}" for g in goals)
-                     + f" | {total}/{b['trials'] * len(goals)} | - | - |")
+                     + f" | {total}/{b['trials'] * len(goals)} | - | - | - |")
     (out / "curve.md").write_text("\n".join(lines) + "\n")
 
     fig, (ax, ax_rank) = plt.subplots(1, 2, figsize=(10, 3.8))

@@ -11,11 +11,13 @@ For a batch of (relabelled) transitions:
 * Huber loss, ``gamma = 0.5`` (the paper). The target network's parameters are TorchRL's
   ``target_value_network_params``, kept by a ``HardUpdate``/``SoftUpdate`` updater;
 * optionally (``cql_weight > 0``, not in the paper) the discrete CQL term of TorchRL's
-  ``DiscreteCQLLoss``, ``logsumexp_a Q(s, a) - Q(s, a_taken)``, on the samples whose relabelled goal
-  the taken fold reached, with ``a`` over the fabric pixels of the taken bin's map (computed for the
-  Q-value anyway). There the taken fold is the one that makes the goal, so the term teaches which
-  pick makes which goal instead of lifting every pick; it counters the greedy target's
-  overestimation (a max over thousands of picks of a map that barely depends on the goal).
+  ``DiscreteCQLLoss``, ``t * logsumexp_a (Q(s, a) / t) - Q(s, a_taken)`` (temperature ``t``: 1 is
+  TorchRL's form; a small one weighs the picks valued highest, those a greedy choice would make), on
+  the samples whose relabelled goal the taken fold reached, with ``a`` over the fabric pixels of the
+  taken bin's map (computed for the Q-value anyway) and of ``cql_other_bins`` other bins drawn at
+  random. There the taken fold is the one that makes the goal, so the term teaches which fold makes
+  which goal instead of lifting every pick; it counters the greedy target's overestimation (a max
+  over thousands of folds of a map that barely depends on the goal).
 """
 
 from __future__ import annotations
@@ -38,14 +40,22 @@ class FoldDQNLoss(LossModule):
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
-    def __init__(self, q: PixelQ, gamma: float = 0.5, huber_delta: float = 1.0, cql_weight: float = 0.0) -> None:
+    def __init__(self, q: PixelQ, gamma: float = 0.5, huber_delta: float = 1.0, cql_weight: float = 0.0,
+                 cql_temperature: float = 1.0, cql_other_bins: int = 0) -> None:
         super().__init__()
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
         if not cql_weight >= 0.0:
             raise ValueError(f"cql_weight must be >= 0, got {cql_weight!r}")
+        if not cql_temperature > 0.0:
+            raise ValueError(f"cql_temperature must be > 0, got {cql_temperature!r}")
         self.gamma = float(gamma)
         self.cql_weight = float(cql_weight)
+        self.cql_temperature = float(cql_temperature)
+        n_bins = q.grid.rotations * len(q.grid.scales)
+        if not 0 <= cql_other_bins < n_bins:
+            raise ValueError(f"cql_other_bins must be in [0, {n_bins - 1}] for a {q.grid.rotations}x{len(q.grid.scales)} grid, got {cql_other_bins!r}")
+        self.cql_other_bins = int(cql_other_bins)
         self.huber_delta = float(huber_delta)
         self.convert_to_functional(q, "value_network", create_target_params=True)
 
@@ -82,22 +92,45 @@ class FoldDQNLoss(LossModule):
         return q_next
 
     def taken_values(self, x, mask, rot, scale, row, col, contrast: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``Q(s, a_taken)`` ``[B]`` and, where ``contrast`` is True, the CQL gap ``logsumexp Q - Q(s, a_taken)``
-        over the fabric pixels (and the taken pixel) of the taken bin's map; 0 elsewhere."""
+        """``Q(s, a_taken)`` ``[B]`` and, where ``contrast`` is True, the CQL gap ``t logsumexp (Q / t) - Q(s, a_taken)``
+        over the fabric pixels (and the taken pixel) of the taken bin's map and of ``cql_other_bins``
+        other bins drawn at random (torch's generator, so a resume draws the same); 0 elsewhere."""
         q = self.value_network
-        q_sa = torch.empty(x.shape[0], dtype=torch.float32, device=x.device)
-        gap = torch.zeros(x.shape[0], dtype=torch.float32, device=x.device)
+        n = x.shape[0]
+        q_sa = torch.empty(n, dtype=torch.float32, device=x.device)
+        gap = torch.zeros(n, dtype=torch.float32, device=x.device)
+        candidates: dict[int, list[torch.Tensor]] = {}  # sample -> the Q-values its logsumexp runs over
+
+        def add(idx, rots, j, maps, taken=None):
+            valid = q.pick_mask(mask[idx], rots, j)
+            if taken is not None:  # the taken pixel joins the pool once, below
+                valid[(torch.arange(len(idx), device=x.device), *taken)] = False
+            for k, b in enumerate(idx.tolist()):
+                candidates.setdefault(b, []).append(maps[k][valid[k]])
+
         for j in scale.unique().tolist():
             idx = (scale == j).nonzero().reshape(-1)
             maps = q.maps(x[idx], rot[idx], j).float()
-            pick = torch.arange(len(idx), device=x.device), row[idx], col[idx]
-            q_sa[idx] = maps[pick]
+            q_sa[idx] = maps[torch.arange(len(idx), device=x.device), row[idx], col[idx]]
             sel = contrast[idx].nonzero().reshape(-1)
             if len(sel):
-                valid = q.pick_mask(mask[idx[sel]], rot[idx[sel]], j)
-                valid[torch.arange(len(sel), device=x.device), row[idx[sel]], col[idx[sel]]] = True
-                lse = torch.logsumexp(torch.where(valid, maps[sel], float("-inf")).flatten(1), dim=1)
-                gap[idx[sel]] = lse - q_sa[idx[sel]]
+                add(idx[sel], rot[idx[sel]], j, maps[sel], taken=(row[idx[sel]], col[idx[sel]]))
+        chosen = contrast.nonzero().reshape(-1)
+        if len(chosen) and self.cql_other_bins:
+            n_rot, n_scale = self.value_network.grid.rotations, len(self.value_network.grid.scales)
+            taken_bin = (rot[chosen] * n_scale + scale[chosen])[:, None]
+            # other bins without the taken one: uniform over the remaining n_rot * n_scale - 1
+            other = torch.rand(len(chosen), n_rot * n_scale - 1).argsort(dim=1)[:, : self.cql_other_bins]
+            other = other + (other >= taken_bin).long()
+            samples = chosen[:, None].expand_as(other).reshape(-1)
+            o_rot, o_scale = (other // n_scale).reshape(-1), (other % n_scale).reshape(-1)
+            for j in o_scale.unique().tolist():
+                k = (o_scale == j).nonzero().reshape(-1)
+                add(samples[k], o_rot[k], j, q.maps(x[samples[k]], o_rot[k], j).float())
+        t = self.cql_temperature
+        for b, values in candidates.items():
+            pool = torch.cat(values + [q_sa[b : b + 1]])
+            gap[b] = t * torch.logsumexp(pool / t, dim=0) - q_sa[b]
         return q_sa, gap
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

@@ -55,6 +55,8 @@ class TrainConfig:
     her_ratio: float = 0.5
     target_update: int = 200
     cql_weight: float = 0.0  # weight of the discrete CQL term on goal-reaching samples (0: the paper's plain DQN)
+    cql_temperature: float = 1.0  # of the CQL term's logsumexp (1: TorchRL's DiscreteCQLLoss; small: near a max)
+    cql_other_bins: int = 0  # bins beside the taken one whose picks the CQL term also runs over (drawn per sample)
     early_stop_loss: float = 0.05
     early_stop_window: int = 500
     augment_rotation_deg: float = 3.0
@@ -110,8 +112,8 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
             f"steps, batch_size, target_update and checkpoint_every must be >= 1, got {cfg.steps}, {cfg.batch_size}, "
             f"{cfg.target_update}, {cfg.checkpoint_every}"
         )
-    if not cfg.cql_weight >= 0:
-        raise ValueError(f"cql_weight must be >= 0, got {cfg.cql_weight!r}")
+    if not cfg.cql_weight >= 0 or not cfg.cql_temperature > 0:
+        raise ValueError(f"cql_weight must be >= 0 and cql_temperature > 0, got {cfg.cql_weight!r} and {cfg.cql_temperature!r}")
     if cfg.compute not in COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {cfg.compute!r}")
     if cfg.threads:
@@ -121,6 +123,9 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         raise ValueError(f"the dataset at {cfg.dataset} holds {len(dataset)} transitions; training needs at least 2")
     settings = dataset.metadata["settings"]
     grid = ActionGrid(**settings["grid"])
+    if not 0 <= cfg.cql_other_bins < grid.rotations * len(grid.scales):
+        raise ValueError(f"cql_other_bins must be in [0, {grid.rotations * len(grid.scales) - 1}] for the dataset's "
+                         f"{grid.rotations}x{len(grid.scales)} grid, got {cfg.cql_other_bins!r}")
     resolution = int(settings["env"]["resolution"])
     pixel_size = float(settings["env"]["workspace_size"]) / resolution
     out = Path(cfg.out)
@@ -134,7 +139,8 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         compute = choose_compute(cfg.compute)
     torch.manual_seed(cfg.seed)
     q = build_q(cfg.method, grid, resolution, fast=compute.fast)
-    loss_module = FoldDQNLoss(q, gamma=cfg.gamma, cql_weight=cfg.cql_weight)
+    loss_module = FoldDQNLoss(q, gamma=cfg.gamma, cql_weight=cfg.cql_weight, cql_temperature=cfg.cql_temperature,
+                              cql_other_bins=cfg.cql_other_bins)
     updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
     optimiser = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     her = HindsightGoals(dataset.storage, ratio=cfg.her_ratio, seed=cfg.seed + 1)

@@ -117,16 +117,18 @@ def test_terminal_samples_skip_the_greedy_search_with_the_same_loss(dataset):
     assert out["target"].item() == pytest.approx(float(reference.mean()), rel=1e-6)
 
 
-@pytest.mark.parametrize("method", ["scaled", "noscale"])
-def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_value(dataset, method):
+@pytest.mark.parametrize("method,temperature,others", [("scaled", 1.0, 0), ("noscale", 1.0, 0), ("scaled", 0.05, 0),
+                                                       ("scaled", 0.1, 23), ("noscale", 0.1, 23)])
+def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_value(dataset, method, temperature, others):
     """cql_weight w adds w * mean over goal-reaching samples of (logsumexp over the taken bin's fabric
-    pixels and the taken pixel of Q(s, .) - Q(s, a_taken)), checked by a plain loop over the full maps;
+    pixels and the taken pixel of Q(s, .) - Q(s, a_taken)), checked by a plain loop over the full maps
+    (with 23 other bins: over every bin of the 8x3 grid);
     the TD part stays the paper's loss; a negative weight is refused."""
     from foldrl.training import build_q
 
     torch.manual_seed(5)
     q = build_q(method, TRAIN_GRID, 32, fast=False)
-    loss = FoldDQNLoss(q, gamma=0.5, cql_weight=0.7)
+    loss = FoldDQNLoss(q, gamma=0.5, cql_weight=0.7, cql_temperature=temperature, cql_other_bins=others)
     plain = FoldDQNLoss(q, gamma=0.5)
     plain.load_state_dict(loss.state_dict())
     rb = dataset.sampler_buffer(10)
@@ -141,9 +143,13 @@ def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_va
         maps, valid = q.all_maps(x, batch["fabric_mask"])
     gaps = []
     for b in use.nonzero().reshape(-1).tolist():
-        m, ok = maps[scale[b]][b, rot[b]], valid[scale[b]][b, rot[b]].clone()
-        ok[row[b], col[b]] = True
-        gaps.append(torch.logsumexp(m[ok], 0) - m[row[b], col[b]])
+        m = maps[scale[b]][b, rot[b]]
+        ok = [v[b].clone() for v in valid]  # every bin's fabric pixels, the taken pixel counted once
+        ok[scale[b]][rot[b], row[b], col[b]] = False
+        pool = [m[ok[scale[b]][rot[b]]], m[row[b], col[b]][None]]
+        if others:  # 23 others: every bin of the grid
+            pool = [torch.cat([maps[j][b][ok[j]] for j in range(3)]), m[row[b], col[b]][None]]
+        gaps.append(temperature * torch.logsumexp(torch.cat(pool) / temperature, 0) - m[row[b], col[b]])
     expected = torch.stack(gaps).mean()
     out, ref = loss(batch), plain(batch)
     assert out["cql_gap"].item() == pytest.approx(expected.item(), rel=1e-5)
@@ -151,6 +157,10 @@ def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_va
     assert out["loss"].item() == pytest.approx(ref["loss"].item() + 0.7 * expected.item(), rel=1e-5)
     with pytest.raises(ValueError, match="cql_weight must be >= 0, got -1"):
         FoldDQNLoss(q, cql_weight=-1.0)
+    with pytest.raises(ValueError, match="cql_temperature must be > 0, got 0"):
+        FoldDQNLoss(q, cql_weight=1.0, cql_temperature=0.0)
+    with pytest.raises(ValueError, match=r"cql_other_bins must be in \[0, 23\] for a 8x3 grid, got 24"):
+        FoldDQNLoss(q, cql_weight=1.0, cql_other_bins=24)
 
 
 def test_augmentation_moves_images_and_pick_together():

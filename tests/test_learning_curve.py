@@ -50,8 +50,8 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
         diag = p["diagnostic"]["triangle"]
         assert 0.0 <= diag["oracle_rank"] <= 1.0 and diag["greedy_q"] >= diag["oracle_q"] - 1e-6
         disc = p["goal_discrimination"]  # the data-side diagnostic: greedy Q is at least Q at the taken pick
-        assert disc["transitions"] == 20 and disc["max_q_reached"] >= disc["q_taken_reached"] - 1e-6
-        assert 0.0 <= disc["overrated"] <= 1.0
+        assert 20 <= disc["transitions"] <= 40 and disc["max_q_reached"] >= disc["q_taken_reached"] - 1e-6
+        assert 0.0 <= disc["overrated"] <= 1.0 and 0.0 <= disc["greedy_taken_fold"] <= disc["greedy_taken_bin"] <= 1.0
     grid_oracle = json.loads((out / "baselines" / "grid_oracle.json").read_text())
     assert grid_oracle["successes"] == {"triangle": 1}
     assert "| scaled (scaled) | 6 | " in (out / "curve.md").read_text()
