@@ -275,5 +275,12 @@ def test_training_refuses_bad_settings(dataset, tmp_path):
     with pytest.raises(ValueError, match="compute must be one of .*got 'fp16'"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "z"), compute="fp16", steps=1, progress=False))
     assert not (tmp_path / "z").exists()
+    with pytest.raises(ValueError, match=r"cql_other_bins must be in \[0, 23\] for the dataset's 8x3 grid, got 24"):
+        train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "c"), cql_weight=0.3, cql_other_bins=24, steps=1,
+                          progress=False))
+    with pytest.raises(ValueError, match="cql_weight must be >= 0 and cql_temperature > 0, got 0.3 and -1"):
+        train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "c"), cql_weight=0.3, cql_temperature=-1.0, steps=1,
+                          progress=False))
+    assert not (tmp_path / "c").exists()
     with pytest.raises(FileNotFoundError, match="no fold dataset"):
         train(TrainConfig(dataset=str(tmp_path / "nothing"), out=str(tmp_path / "y"), steps=1, progress=False))
