@@ -108,25 +108,22 @@ class FoldDQNLoss(LossModule):
             for k, b in enumerate(idx.tolist()):
                 candidates.setdefault(b, []).append(maps[k][valid[k]])
 
-        for j in scale.unique().tolist():
-            idx = (scale == j).nonzero().reshape(-1)
-            maps = q.maps(x[idx], rot[idx], j).float()
+        for j, idx, maps in q.maps_by_scale(x, rot, scale):
             q_sa[idx] = maps[torch.arange(len(idx), device=x.device), row[idx], col[idx]]
             sel = contrast[idx].nonzero().reshape(-1)
             if len(sel):
                 add(idx[sel], rot[idx[sel]], j, maps[sel], taken=(row[idx[sel]], col[idx[sel]]))
         chosen = contrast.nonzero().reshape(-1)
         if len(chosen) and self.cql_other_bins:
-            n_rot, n_scale = self.value_network.grid.rotations, len(self.value_network.grid.scales)
+            n_rot, n_scale = q.grid.rotations, len(q.grid.scales)
             taken_bin = (rot[chosen] * n_scale + scale[chosen])[:, None]
             # other bins without the taken one: uniform over the remaining n_rot * n_scale - 1
             other = torch.rand(len(chosen), n_rot * n_scale - 1).argsort(dim=1)[:, : self.cql_other_bins]
             other = other + (other >= taken_bin).long()
             samples = chosen[:, None].expand_as(other).reshape(-1)
             o_rot, o_scale = (other // n_scale).reshape(-1), (other % n_scale).reshape(-1)
-            for j in o_scale.unique().tolist():
-                k = (o_scale == j).nonzero().reshape(-1)
-                add(samples[k], o_rot[k], j, q.maps(x[samples[k]], o_rot[k], j).float())
+            for j, k, maps in q.maps_by_scale(x[samples], o_rot, o_scale):
+                add(samples[k], o_rot[k], j, maps)
         t = self.cql_temperature
         for b, values in candidates.items():
             pool = torch.cat(values + [q_sa[b : b + 1]])

@@ -172,13 +172,17 @@ class PixelQ(TensorDictModuleBase):
                 valid.append(ok.reshape(b, n_rot, size, size))
         return q_maps, valid
 
+    def maps_by_scale(self, x: torch.Tensor, rot: torch.Tensor, scale: torch.Tensor):
+        """Each sample's own bin's Q-map, one scale at a time: yields ``(j, idx, maps [len(idx), S_j, S_j])``."""
+        for j in scale.unique().tolist():
+            idx = (scale == j).nonzero().reshape(-1)
+            yield j, idx, self.maps(x[idx], rot[idx], j).float()
+
     def values_at(self, x: torch.Tensor, rot: torch.Tensor, scale: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
         """Q of each sample's own bin at its canvas pixel: ``[B]`` (the loss's single pixel)."""
         out = torch.empty(x.shape[0], dtype=torch.float32, device=x.device)
-        for j in scale.unique().tolist():
-            idx = (scale == j).nonzero().reshape(-1)
-            q = self.maps(x[idx], rot[idx], j)
-            out[idx] = q[torch.arange(len(idx)), row[idx], col[idx]].float()
+        for _, idx, q in self.maps_by_scale(x, rot, scale):
+            out[idx] = q[torch.arange(len(idx)), row[idx], col[idx]]
         return out
 
     def greedy(self, tensordict: TensorDictBase) -> tuple[Greedy, list[torch.Tensor]]:
