@@ -41,6 +41,7 @@ import torch  # noqa: E402
 from envs import make_env, reset_request  # noqa: E402
 from envs.goals import fold_to_action, get_goal  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
+
 from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 
 PROGRAMS = ("triangle", "double_straight", "double_triangle")

@@ -40,6 +40,7 @@ from envs import ResetMode, SuccessMeasure, make_env  # noqa: E402
 from envs.goals import GOALS, PAPER_GOALS, FoldProgram, GoalProgramFailed, double_triangle, make_goal, run_program  # noqa: E402
 from envs.newton_cloth import ClothConfig  # noqa: E402
 from envs.pictures import image_sheet, save_png, upscale  # noqa: E402
+
 from sapien_variants import VARIANTS  # noqa: E402  (benchmarks/, beside this script)
 
 
@@ -118,7 +119,7 @@ def main(argv=None) -> int:
     ap.add_argument("--save", default="", help="folder for every goal's and trial's images and particles (none if empty)")
     ap.add_argument("--double_triangle_pick", default="", metavar="ALONG,ACROSS",
                     help="the double triangle's second pick, metres in from the triangle's tip along the first crease "
-                         "and across it (default: the program's, 0.045,0.03; 0.014,0 picks at the tip, as before 2026-12-17)")
+                         "and across it (default: the program's, 0.045,0.03; 0.014,0 picks at the tip)")
     args = ap.parse_args(argv)
     variants = [v for v in args.variants.split(",") if v]
     goals = list(PAPER_GOALS) if args.goals == "paper" else [g for g in args.goals.split(",") if g]

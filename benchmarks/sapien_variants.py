@@ -2,11 +2,11 @@
 (``sapien_cloth_speed.py``: seconds per fold; ``sapien_goal_repeatability.py``: goal repeatability),
 so that a variant's name means the same settings in every table of ``docs/sapien_backend.md``.
 
-Each entry: name -> (what changes, ``ClothConfig`` overrides, env overrides). Every variant but
-``default`` changes ``fine``, the defaults of 2026-12-15 (1.67 ms x 3 VBD iterations throughout,
-self-contact detected before and after the solver's initialisation), as they were measured then;
-``fast`` is those settings' two faster schedules, the defaults since 2026-12-16. The variants named
-``fast+...`` (measured from 2026-12-17 on) change ``fast`` instead.
+Each entry: name -> (what changes, ``ClothConfig`` overrides, env overrides). ``default`` is the
+defaults. The plain variants change ``fine`` (1.67 ms x 3 VBD iterations throughout, self-contact
+detected before and after the solver's initialisation), the reference they were measured against;
+``fast`` is ``fine`` with the two faster schedules, which are the defaults; the variants named
+``fast+...`` change ``fast`` instead.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ _FINE = {"free_substeps_per_frame": 20, "free_iterations": 3, "self_contact_dete
 
 _CHANGES: dict[str, tuple[str, dict, dict]] = {
     # cloth steps
-    "sub3.3_it4": ("3.33 ms substeps with 4 VBD iterations throughout (the defaults before 2026-12-15)",
+    "sub3.3_it4": ("3.33 ms substeps with 4 VBD iterations throughout",
                    _OLD_STEPS, {}),
     "it2": ("2 VBD iterations (default 3)", {"iterations": 2, "free_iterations": 2}, {}),
     "free3.3_it4": ("frames with nothing held (the fall after the release, the settle) at 3.33 ms with 4 "
@@ -64,7 +64,7 @@ _CHANGES: dict[str, tuple[str, dict, dict]] = {
     "contact_ke1e5": ("particle contact stiffness 1e5 (default 1e4)", {"contact_ke": 1.0e5}, {}),
 }
 
-# changes of ``fast`` (the defaults since 2026-12-16), measured from 2026-12-17 on
+# changes of ``fast`` (the defaults' schedules)
 _ON_FAST: dict[str, tuple[str, dict, dict]] = {
     "fast+move1.3": ("slower carries: 1.3 s per 13 cm (default 0.9)", {}, {"move_time": 1.3}),
     "fast+lift0.3": ("carry height 0.3 x distance (default 0.4)", {}, {"lift_ratio": 0.3}),
@@ -76,7 +76,7 @@ _ON_FAST: dict[str, tuple[str, dict, dict]] = {
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "default": ("defaults (11x11 + cell centres, 1.67 ms x 3 while held, 3.33 ms x 4 free, self-contact detected "
                 "once per substep, settle on p98 speed)", {}, {}),
-    "fine": ("the defaults before 2026-12-16: 1.67 ms x 3 throughout, self-contact detected twice per substep",
+    "fine": ("1.67 ms x 3 throughout, self-contact detected twice per substep (the reference)",
              _FINE, {}),
     **{name: (change, {**_FINE, **cloth}, env) for name, (change, cloth, env) in _CHANGES.items()},
     **{name: (change, {**_FINE, **_FAST, **cloth}, env) for name, (change, cloth, env) in _ON_FAST.items()},

@@ -140,18 +140,12 @@ def _triangle_in_half(along: float, across: float) -> Fold:
     """The second fold of the double triangle: the triangle's top-right tip over its bottom-left tip,
     the crease its symmetry axis (the other diagonal).
 
-    That tip lies on the first fold's crease. Folded, the crease stands up in a rounded loop that the
-    colour mask leaves out up to 2.3 cm deep (the physical backend at 64 px), so a pick at the tip (as
-    ``_corner_crease(1, 1, ...)``) snapped 1.1-2.5 cm to the mask's edge and the fingers held the one
-    particle there. The pick lies ``along`` metres in from the tip along the first crease and
-    ``across`` metres into the triangle; the crease stays the same (the pick moves along the fold
-    direction with the distance, then parallel to the crease). At 4.5 and 3 cm (the default of
-    ``double_triangle``) it lies beyond the loop, where the two layers lie flat (its surface point
-    4-7 mm above the table in 9 of 10 starts), 1.1 cm inside the triangle's other edge. Measured on
-    the physical backend, the double triangle alone on seeds 4-11 (the same 80 jittered starts each): 78/80 there, most
-    trials within 0.1-0.2 cm RMS of the goal's particles; 75/80 at 4.5 and 2.25 cm, where the pick
-    met the loop's flank 0.8-2.2 cm above the table, 54/80 picked at the tip; on one sequence at 3
-    and 1.5 cm every trial whose pick snapped 5 mm or more missed its goal."""
+    That tip lies on the first fold's crease, which stands up in a rounded loop that the colour mask
+    leaves out, so a pick there snaps off the crease and the fingers hold one particle. The pick lies
+    ``along`` metres in from the tip along the first crease and ``across`` metres into the triangle,
+    where the two layers lie flat; the crease stays the same (the pick moves along the fold direction
+    with the distance, then parallel to the crease). How often each pick repeats the goal on the
+    physical backend: ``docs/sapien_backend.md``."""
     fold = _corner_crease(1, 1, _HALF_DIAGONAL).with_distance(2.0 * (_HALF_DIAGONAL - along))
     return Fold((fold.pick[0] - across * _D, fold.pick[1] + across * _D), fold.angle, fold.distance)
 
@@ -160,7 +154,7 @@ def double_triangle(second_pick_along: float = 0.045, second_pick_across: float 
     """Goal f), the double triangle, with its second pick ``second_pick_along`` metres in from the
     triangle's tip along the first crease and ``second_pick_across`` metres across it into the
     triangle (``_triangle_in_half``); the goal library holds the defaults. ``(EDGE_INSET, 0)`` picks
-    at the tip, the program before 2026-12-17. Every choice has the same crease, so on the analytic
+    at the tip, on the crease, which the fabric mask leaves out. Every choice has the same crease, so on the analytic
     env the same result."""
     along, across = float(second_pick_along), float(second_pick_across)
     if not (math.isfinite(along) and 0.0 <= along < _HALF_DIAGONAL):

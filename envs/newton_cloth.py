@@ -4,20 +4,14 @@ Units inside the simulator are centimetres (VBD is better conditioned there); th
 and return metres in the table frame: ``x, y`` on the table top centred on the workspace, ``z`` up
 from the table top.
 
-Speed levers (measured in ``benchmarks/sapien_cloth_speed.py``, defaults in :class:`ClothConfig`):
-an odd particle grid (folds along triangle edges); 1.67 ms substeps with 3 VBD iterations while the
-fingers hold the towel (against 3.33 ms x 4 the towel follows the fingers instead of stretching
-1.5-1.8x behind them, and the four-layer goals repeat, at 1.3x the time); frames with nothing held
-on a coarser schedule of their own (``free_*``: 3.33 ms x 4) and self-contact detected once per
-substep, before the solver's initialisation (together 0.76x the time per fold of 1.67 ms x 3
-throughout with detection before and after, and the double triangle repeated more often: the
-defaults since 2026-12-16); VBD's DAT truncation (which keeps the layers from passing through each
-other) may run once per VBD iteration instead of after each of its 3 colours
-(``self_contact_truncation="per_iteration"``: 0.79-0.84x per fold of the defaults before 2026-12-16,
-but it repeated the double triangle less often than today's defaults, so not the default); the VBD
-colouring without bending constraints; Warp graph capture of one frame of each schedule (CPU too:
-half the cost of launching the kernels one by one); and settle detection on the 98th percentile of
-particle speed instead of a fixed settle time.
+Speed levers (defaults in :class:`ClothConfig`; measured in ``benchmarks/sapien_cloth_speed.py`` and
+``docs/sapien_backend.md``): an odd particle grid (folds along triangle edges); 1.67 ms substeps with
+3 VBD iterations while the fingers hold the towel, so that it follows the fingers instead of
+stretching behind them; frames with nothing held on a coarser schedule of their own (``free_*``) and
+self-contact detected once per substep; optionally VBD's DAT truncation once per iteration instead of
+after each colour (faster, but the double triangle repeats less often); the VBD colouring without
+bending constraints; Warp graph capture of one frame of each schedule (on the CPU too: half the cost
+of launching the kernels one by one); and settle detection on the 98th percentile of particle speed.
 
 The gripper is kinematic: grasped particles get zero mass and follow the gripper target, written
 by a kernel inside the captured frame, so one graph serves every held phase of a fold (free frames
@@ -56,9 +50,9 @@ class ClothConfig:
     iterations: int = 3
     # frames with nothing grasped (the fall after a release, the settle, resets) are stepped with their
     # own substeps and iterations: nothing pulls on the cloth then, so 3.33 ms x 4 (the held frames'
-    # small substeps are there for the fingers' pull). Since 2026-12-16, with self-contact detected
-    # once per substep: together ~0.8x the time per fold of 1.67 ms x 3 throughout with detection
-    # twice (the defaults before), and the four-layer goals repeated at least as often (docs/sapien_backend.md)
+    # small substeps are there for the fingers' pull); with self-contact detected once per substep this
+    # takes ~0.8x the time per fold of the held schedule throughout, and the layered goals repeat at
+    # least as often (docs/sapien_backend.md)
     free_substeps_per_frame: int = 10
     free_iterations: int = 4
     self_contact_margin: float = 0.0025
@@ -72,9 +66,8 @@ class ClothConfig:
     free_self_contact_detection: str = "pre_init"
     # when VBD's DAT truncation cuts the particles' moves back so that no layer passes through another:
     # "per_colour" (Newton's own: after every colour's sweep) or "per_iteration" (once, after the last
-    # colour's sweep; the earlier colours' moves are applied uncut and cut with it). The second made a
-    # fold of the defaults before 2026-12-16 0.79-0.84x as long, but repeated the double triangle
-    # less often than today's defaults (docs/sapien_backend.md), so it is not the default
+    # colour's sweep; the earlier colours' moves are applied uncut and cut with it). The second makes a
+    # fold faster but repeats the double triangle less often (docs/sapien_backend.md), so it is not the default
     self_contact_truncation: str = "per_colour"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4

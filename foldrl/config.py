@@ -5,13 +5,18 @@
 * Values are parsed by the field's type: ``int``, ``float``, ``str``, ``bool`` (true/false/1/0/yes/no),
   tuples as comma-separated lists (``--grid.scales=2,1,0.5``).
 * ``--preset=NAME`` applies a named set of values first (e.g. ``paper``); later flags override it.
-* ``--help`` lists every field with the value it would run with (after presets and flags).
-* An unknown key or a value that does not parse is an error naming it.
+* ``--help`` lists every field with the value it would run with (after presets and flags) and its
+  description (the comment beside the field in its dataclass), and each preset with what it does.
+* An unknown key (with the nearest valid ones) or a value that does not parse is an error naming it;
+  so is a key the recipe sets itself (``fixed``), which ``--help`` does not offer.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import inspect
+import re
 import sys
 import typing
 from typing import Any, Mapping, Sequence
@@ -30,6 +35,39 @@ _FALSE = {"0", "false", "no", "off"}
 def _fields(cls) -> dict[str, tuple[Any, dataclasses.Field]]:
     hints = typing.get_type_hints(cls)
     return {f.name: (hints[f.name], f) for f in dataclasses.fields(cls)}
+
+
+_FIELD_LINE = re.compile(r"^\s+(\w+)\s*:[^#]*?(?:\s#\s*(.*))?$")
+_COMMENT_LINE = re.compile(r"^\s+#\s?(.*)$")
+
+
+def field_descriptions(cls) -> dict[str, str]:
+    """Each field's description: the comment after it on its line, else the comment lines above it."""
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    names, out, above = {f.name for f in dataclasses.fields(cls)}, {}, []
+    for line in source.splitlines()[1:]:
+        comment = _COMMENT_LINE.match(line)
+        if comment:
+            above.append(comment.group(1).strip())
+            continue
+        match = _FIELD_LINE.match(line)
+        if match and match.group(1) in names and match.group(1) not in out:
+            text = (match.group(2) or "").strip() or " ".join(above)
+            if text:
+                out[match.group(1)] = text
+        above = []
+    return out
+
+
+def _all_keys(cfg, prefix: str = "") -> list[str]:
+    keys = []
+    for name, (_, _) in _fields(type(cfg)).items():
+        value = getattr(cfg, name)
+        keys += _all_keys(value, f"{prefix}{name}.") if dataclasses.is_dataclass(value) else [f"{prefix}{name}"]
+    return keys
 
 
 def _parse_value(key: str, text: str, kind) -> Any:
@@ -73,8 +111,9 @@ def apply_overrides(cfg, overrides: Mapping[str, Any]):
             fields = _fields(type(node))
             if part not in fields:
                 path = ".".join(parts[:i])
-                valid = ", ".join(sorted(fields))
-                raise ConfigError(f"unknown config key --{key}" + (f" (in {path})" if path else "") + f"; valid: {valid}")
+                close = difflib.get_close_matches(key, _all_keys(cfg), n=3, cutoff=0.6)
+                hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else f"; valid: {', '.join(sorted(fields))}"
+                raise ConfigError(f"unknown config key --{key}" + (f" (in {path})" if path else "") + hint)
             kind, _ = fields[part]
             if i < len(parts) - 1:
                 child = getattr(node, part)
@@ -99,20 +138,27 @@ def config_to_dict(cfg) -> dict[str, Any]:
     return out
 
 
-def config_help(cfg, prefix: str = "") -> list[str]:
+def config_help(cfg, prefix: str = "", hidden: Sequence[str] = ()) -> list[str]:
+    """``--key=value  description`` per field, as the run would use it; ``hidden`` keys left out."""
     lines = []
+    about = field_descriptions(type(cfg))
     for name, (kind, _) in _fields(type(cfg)).items():
         value = getattr(cfg, name)
         if dataclasses.is_dataclass(value):
-            lines += config_help(value, f"{prefix}{name}.")
-        else:
+            lines += config_help(value, f"{prefix}{name}.", hidden)
+        elif f"{prefix}{name}" not in hidden:
             shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
-            lines.append(f"  --{prefix}{name}={shown}")
+            text = f"  --{prefix}{name}={shown}"
+            lines.append(f"{text:<42}  {about[name]}" if name in about else text)
     return lines
 
 
-def parse_config(cfg, argv: Sequence[str] | None = None, presets: Mapping[str, Mapping[str, Any]] | None = None, prog: str = ""):
-    """Parse ``argv`` (default ``sys.argv[1:]``) into a copy of the default config ``cfg``."""
+def parse_config(cfg, argv: Sequence[str] | None = None, presets: Mapping[str, Mapping[str, Any]] | None = None, prog: str = "",
+                 preset_help: Mapping[str, str] | None = None, fixed: Mapping[str, str] | None = None):
+    """Parse ``argv`` (default ``sys.argv[1:]``) into a copy of the default config ``cfg``.
+    ``preset_help``: what each preset does, for ``--help``; ``fixed``: keys the recipe sets itself
+    -> why (refused on the command line, not offered by ``--help``)."""
+    fixed = dict(fixed or {})
     argv = list(sys.argv[1:] if argv is None else argv)
     presets = presets or {}
     pairs: list[tuple[str, str]] = []
@@ -133,6 +179,8 @@ def parse_config(cfg, argv: Sequence[str] | None = None, presets: Mapping[str, M
             i += 1
         else:
             raise ConfigError(f"{arg} needs a value: --key=value")
+        if key in fixed:
+            raise ConfigError(f"--{key} cannot be set here: {fixed[key]}")
         pairs.append((key, value))
         i += 1
     for key, value in pairs:
@@ -142,7 +190,11 @@ def parse_config(cfg, argv: Sequence[str] | None = None, presets: Mapping[str, M
             cfg = apply_overrides(cfg, presets[value])
     cfg = apply_overrides(cfg, {k: v for k, v in pairs if k != "preset"})
     if want_help:  # the settings as they would run, after the presets and flags given
-        print(f"usage: {prog or 'recipe'} [--key=value ...]" + (f"  presets: {', '.join(presets)}" if presets else ""))
-        print("\n".join(config_help(cfg)))
+        print(f"usage: {prog or 'recipe'} [--preset=NAME] [--key=value ...]" if presets else f"usage: {prog or 'recipe'} [--key=value ...]")
+        if presets:
+            print("presets (applied first; later flags override them):")
+            print("\n".join(f"  {name:<10} {(preset_help or {}).get(name, '')}".rstrip() for name in presets))
+        print("settings:")
+        print("\n".join(config_help(cfg, hidden=tuple(fixed))))
         raise SystemExit(0)
     return cfg

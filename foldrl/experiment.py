@@ -41,7 +41,7 @@ from foldrl.policies import GreedyFoldPolicy
 from foldrl.settings import CollectConfig, GridConfig
 from foldrl.training import TrainConfig, load_q, train
 
-__all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS"]
+__all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS", "EXPERIMENT_PRESET_HELP"]
 
 METHODS = ("scaled", "noscale", "random", "oracle", "grid_oracle")
 
@@ -52,10 +52,15 @@ class ExperimentConfig:
     collect: CollectConfig = field(default_factory=CollectConfig)  # the dataset; its grid is the training grid
     train: TrainConfig = field(default_factory=TrainConfig)
     test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # rotations 0: the training grid
-    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False, baselines=False, ablation=False))
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False, baselines=(), ablation=False))
     out: str = ""  # default runs/experiments/<method>_<backend>_<resolution>px_<rotations>x<scales>
 
 
+EXPERIMENT_PRESET_HELP = {
+    "paper": "the paper's settings: 200 px, 300 folds, 20k steps",
+    "cpu": "64 px, 1500 steps (the analytic env: minutes per run on a 2-core CPU)",
+    "tiny": "a smoke run: 32 px, 40 folds, 20 steps, 2 trials",
+}
 EXPERIMENT_PRESETS = {
     "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "train.early_stop_loss": 0.05},
     "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0},

@@ -52,7 +52,7 @@ class CurveConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien", resolution=64))
     # seed 1: settings and checkpoints are chosen on this curve, the final tables use seed 0
     eval: EvalConfig = field(default_factory=lambda: EvalConfig(
-        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, test_grid=False, baselines=False, ablation=False))
+        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, test_grid=False, baselines=(), ablation=False))
     baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
     centre_bias: float = 4.0  # of the random baseline
     steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)

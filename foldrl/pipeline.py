@@ -22,34 +22,37 @@ from pathlib import Path
 import numpy as np
 
 from envs import ResetMode, reset_request
-from envs.goals import GOALS, PAPER_GOALS
-from envs.pictures import image_sheet, save_png, upscale
+from envs.goals import GOALS
+from envs.pictures import upscale
 from foldrl.action_grid import TEST_GRID
 from foldrl.collection import collect
 from foldrl.config import config_to_dict
 from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, evaluate_policy, goal_images, results_table
 from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.qfunction import PixelQ
-from foldrl.reporting import heatmap_overlay, plot_iou_curves, save_rollout_gif
+from foldrl.reporting import plot_iou_curves, save_heatmap_figure, save_rollout_gif
 from foldrl.settings import CollectConfig
 from foldrl.training import TrainConfig, load_q, train
 
 __all__ = [
-    "BASELINES", "EvalConfig", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "eval_env", "evaluate_methods",
+    "BASELINES", "EvalConfig", "check_eval", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "eval_env", "evaluate_methods",
     "run_pipeline", "write_report",
 ]
 
 
+BASELINES = ("random", "oracle", "grid_oracle")
+
+
 @dataclass
 class EvalConfig:
-    trials: int = 10
-    max_folds: int = 5
+    trials: int = 10  # trials per goal (the paper: 10)
+    max_folds: int = 5  # folds per trial at most; a trial stops at success
     goals: tuple[str, ...] = ()  # empty: every goal of the library
     test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
-    baselines: bool = True  # random policy, program oracle and grid oracle under the same protocol
+    baselines: tuple[str, ...] = BASELINES  # evaluated beside the policy: random, oracle, grid_oracle (empty: none)
     ablation: bool = True  # also train the other method (no-scale beside scaled) on the same dataset
-    seed: int = 0
-    progress: bool = True
+    seed: int = 0  # the trials' jittered starts and the random baseline (the final tables use 0)
+    progress: bool = True  # show progress bars
 
 
 @dataclass
@@ -57,7 +60,7 @@ class PipelineConfig:
     collect: CollectConfig = field(default_factory=CollectConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    out: str = ""  # default runs/dqn_<method>_<backend>_<resolution>px
+    out: str = ""  # the run's folder; default runs/dqn_<method>_<backend>_<resolution>px
 
 
 PIPELINE_PRESETS = {
@@ -66,17 +69,30 @@ PIPELINE_PRESETS = {
     # a fixed budget of 1500 steps: on the analytic env the paper's early stop (mean loss < 0.05) fires after
     # ~560 steps, before the policy has learned most goals (measured: 1 goal at 557 steps, 5 at 2000)
     "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
-    # the main job (./run.sh): the whole pipeline on the physical SAPIEN + Newton backend, sized for a
-    # 2-core CPU (< 30 min there): 100 random folds (~1/3 of the paper's hour), 500 training steps, the
-    # scaled policy beside the random policy and the program oracle, 2 trials of up to 4 folds (every
-    # paper goal needs at most 4) per paper goal. --eval.test_grid=true --eval.ablation=true add the
-    # 16x5 grid and the no-scale net.
-    "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 100,
-               "collect.out": "data/random_sapien_64px_100", "train.steps": 500, "train.early_stop_loss": 0.0,
-               "eval.trials": 2, "eval.max_folds": 4, "eval.goals": PAPER_GOALS, "eval.test_grid": False,
-               "eval.ablation": False},
+    # the main job (./run.sh), sized for a 2-core CPU (< 30 min there): the committed 300-fold physical
+    # dataset (complete, so nothing is collected), 1000 steps of the scaled FCN-DQN with the CQL term on
+    # two threads, and the two goals it learns first on the learning curve (docs/results/learning_curve_
+    # sapien_64px/), 6 trials each beside the random policy and the grid oracle.
+    "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 300,
+               "collect.out": "datasets/random_sapien_64px_300", "train.steps": 1000, "train.early_stop_loss": 0.0,
+               "train.cql_weight": 0.3, "train.cql_temperature": 0.1, "train.cql_other_bins": 3, "train.threads": 2,
+               "eval.trials": 6, "eval.max_folds": 4, "eval.goals": ("small_inward", "double_inward"),
+               "eval.baselines": ("random", "grid_oracle"), "eval.test_grid": False, "eval.ablation": False},
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
+}
+
+
+PIPELINE_PRESET_HELP = {
+    "paper": "the paper's settings on the analytic env: 200 px, 300 folds, 20k steps (~34 h on a 2-core CPU)",
+    "cpu": "the paper's comparison on the analytic env at 64 px: 300 folds, 1500 steps per method, 10 trials (~20 min)",
+    "sapien": "the main job (./run.sh): the committed 300 physical folds, 1000 steps with the CQL term, two goals (~30 min)",
+    "tiny": "a smoke run of every stage on the analytic env: 40 folds, 20 steps, 2 trials (~30 s)",
+}
+PIPELINE_FIXED = {
+    "train.dataset": "the pipeline trains on the dataset at --collect.out",
+    "train.out": "the pipeline trains into <out>/train (set --out)",
+    "train.method": "the recipe's method (recipes/dqn_scaled.py or recipes/dqn_noscale.py)",
 }
 
 
@@ -89,7 +105,14 @@ def eval_env(env_cfg, eval_cfg: EvalConfig):
     return env_cfg.make(seed=eval_cfg.seed, max_folds=max(10, eval_cfg.max_folds))
 
 
-BASELINES = ("random", "oracle", "grid_oracle")
+def check_eval(cfg: EvalConfig) -> None:
+    """Refuse unknown goal or baseline names before any work starts."""
+    unknown = [g for g in cfg.goals if g not in GOALS]
+    if unknown:
+        raise ValueError(f"--eval.goals: unknown goal(s) {unknown}; choose from {list(GOALS)}")
+    unknown = [b for b in cfg.baselines if b not in BASELINES]
+    if unknown:
+        raise ValueError(f"--eval.baselines: unknown baseline(s) {unknown}; choose from {list(BASELINES)} (empty: none)")
 
 
 def baseline_policies(env, grid, centre_bias: float, seed: int, random: bool = True, oracle: bool = True,
@@ -135,6 +158,7 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
     start = time.time()
     method = cfg.train.method
     out = Path(cfg.out or f"runs/dqn_{method}_{cfg.collect.env.backend}_{cfg.collect.env.resolution}px")
+    check_eval(cfg.eval)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
 
@@ -155,11 +179,12 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
         trained_other, q_other = train_method(other, f"train_{other}")
         policies[other] = _greedy(q_other)
     if cfg.eval.baselines:
-        policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed)
+        policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed,
+                                      **{name: name in cfg.eval.baselines for name in BASELINES})
     methods = evaluate_methods(env, policies, cfg.eval)
     header = (
         f"Backend `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; dataset {data.transitions} random folds "
-        f"({data.path}); {method} trained {trained.steps} steps (mean loss {trained.final_loss:.4f}"
+        f"({data.path}{'; found complete, nothing collected' if data.collected_now == 0 else ''}); {method} trained {trained.steps} steps (mean loss {trained.final_loss:.4f}"
         f"{', early stop' if trained.stopped_early else ''})"
         + (f", {other} {trained_other.steps} steps (mean loss {trained_other.final_loss:.4f})" if cfg.eval.ablation else "")
         + f"; {cfg.eval.trials} trials per goal, up to "
@@ -174,9 +199,8 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
             save_rollout_gif(ev.frames[0], upscale(goal_pixels), out / f"rollout_{goal}.gif")
         td = env.reset(reset_request(ResetMode.FLAT, goal_pixels))
         td = GreedyFoldPolicy(q, keep_heatmaps=True)(td)
-        overlay = heatmap_overlay(td["pixels"].numpy(), td["q_heatmap"].numpy())
-        titles = ["start", f"Q: rotation {int(td['rotation_index'])}, scale {int(td['scale_index'])}", "goal"]
-        save_png(out / f"heatmap_{goal}.png", image_sheet([td["pixels"].numpy(), overlay, goal_pixels], titles, columns=3))
+        save_heatmap_figure(out / f"heatmap_{goal}.png", td["pixels"].numpy(), td["q_heatmap"].numpy(), goal_pixels,
+                            td["action"].tolist())
     seconds = time.time() - start
     summary = {"out": str(out), "dataset": str(data.path), "train_steps": trained.steps, "seconds": seconds,
                "results": {m: {g: ev.success_count for g, ev in res.items()} for m, res in methods.items()}}
@@ -192,6 +216,7 @@ def pipeline_main(argv=None, method: str = "scaled") -> int:
 
     def body():
         base = apply_overrides(PipelineConfig(), {"train.method": method})
-        run_pipeline(parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py"))
+        run_pipeline(parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py",
+                                  preset_help=PIPELINE_PRESET_HELP, fixed=PIPELINE_FIXED))
 
     return run_recipe(body)

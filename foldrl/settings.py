@@ -7,19 +7,19 @@ from dataclasses import dataclass, field
 from envs import FoldEnv, make_env
 from foldrl.action_grid import ActionGrid
 
-__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "COLLECT_PRESETS"]
+__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "COLLECT_PRESETS", "COLLECT_PRESET_HELP"]
 
 
 @dataclass
 class EnvConfig:
     """Which fold env to build and how (the paper's camera and towel by default)."""
 
-    backend: str = "ideal"
-    resolution: int = 200
-    workspace_size: float = 0.33
-    towel_size: float = 0.30
-    flat_jitter_deg: float = 2.0
-    flat_jitter_m: float = 0.004
+    backend: str = "ideal"  # ideal (analytic), sapien (SAPIEN Panda + Newton towel) or hardware (a fold server)
+    resolution: int = 200  # image side in pixels (the paper: 200)
+    workspace_size: float = 0.33  # metres the image spans (the paper: 0.33)
+    towel_size: float = 0.30  # side of the square towel in metres (the paper: 0.30)
+    flat_jitter_deg: float = 2.0  # random rotation of a jittered flat start (the evaluation start), up to this
+    flat_jitter_m: float = 0.004  # random offset of a jittered flat start, up to this, in metres
     # backend "hardware" only: the fold server's address (the token comes from FOLDRL_SERVER_TOKEN)
     server: str = "tcp://127.0.0.1:5555"
 
@@ -41,9 +41,9 @@ class EnvConfig:
 class GridConfig:
     """Rotation x scale bins (paper, training: 8 x {2, 1, 0.5}, unit fold 13 cm)."""
 
-    rotations: int = 8
-    scales: tuple[float, ...] = (2.0, 1.0, 0.5)
-    unit_distance: float = 0.13
+    rotations: int = 8  # fold directions, evenly spaced (the paper: 8 for training, 16 at test time)
+    scales: tuple[float, ...] = (2.0, 1.0, 0.5)  # image scales; a fold is unit_distance / scale
+    unit_distance: float = 0.13  # fold distance at scale 1, in metres
 
     def make(self) -> ActionGrid:
         return ActionGrid(rotations=self.rotations, scales=self.scales, unit_distance=self.unit_distance)
@@ -57,12 +57,12 @@ class CollectConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     size: int = 300  # transitions (paper: 300, one hour on the real robot)
     out: str = ""  # dataset directory; default data/random_<backend>_<resolution>px
-    seed: int = 0
+    seed: int = 0  # the random policy and the env
     soft_reset_every: int = 5  # folds between soft resets
     centre_bias: float = 4.0  # direction bias of the random policy toward the workspace centre
     workers: int = 1  # parallel envs (TorchRL ParallelEnv) when > 1
     sheet_transitions: int = 8  # transitions shown in <out>/transitions.png (0: no picture)
-    progress: bool = True
+    progress: bool = True  # show a progress bar
 
     def output_dir(self) -> str:
         """``out``, else ``data/random_<backend>_<resolution>px``, with ``_<rotations>x<scales>`` for
@@ -93,6 +93,10 @@ class CollectConfig:
         }
 
 
+COLLECT_PRESET_HELP = {
+    "paper": "the paper's dataset: 300 folds at 200 px",
+    "cpu": "300 folds at 64 px (the analytic env: ~2 s; the physical backend: ~40 min on a 2-core CPU)",
+}
 COLLECT_PRESETS = {
     "paper": {"env.resolution": 200, "size": 300},
     "cpu": {"env.resolution": 64},

@@ -16,14 +16,15 @@ import os
 from foldrl.cli import run_recipe
 from foldrl.collection import collect
 from foldrl.config import parse_config
-from foldrl.settings import COLLECT_PRESETS, CollectConfig
+from foldrl.settings import COLLECT_PRESET_HELP, COLLECT_PRESETS, CollectConfig
 
 
 def main(argv=None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     def body():
-        result = collect(parse_config(CollectConfig(), argv, COLLECT_PRESETS, prog="recipes/collect.py"))
+        result = collect(parse_config(CollectConfig(), argv, COLLECT_PRESETS, prog="recipes/collect.py",
+                                      preset_help=COLLECT_PRESET_HELP))
         rate = result.collected_now / result.seconds if result.seconds else float("nan")
         picture = result.path / "transitions.png"
         print(

@@ -1,19 +1,37 @@
-"""Evaluate a trained checkpoint (any grid, any backend) under the protocol, with optional baselines.
+"""Evaluate trained checkpoints (any grid, any backend) under the protocol, beside the baselines.
 
     python recipes/evaluate.py --checkpoint=runs/dqn_scaled_ideal_64px/train/checkpoint.pt   # at the checkpoint's resolution
-    python recipes/evaluate.py --checkpoint=pretrained/sapien_64px/scaled/checkpoint.pt --env.backend=sapien --eval.max_folds=4
-    python recipes/evaluate.py --checkpoint=... --grid.rotations=16 --grid.scales=2,1.5,1,0.667,0.5
-    python recipes/evaluate.py --checkpoint=... --eval.baselines=false --out=runs/eval16x5
+    python recipes/evaluate.py --checkpoint=... --grid.rotations=16 --grid.scales=2,1.5,1,0.667,0.5 --eval.baselines=
+    # the model card's table (pretrained/README.md): every column, 10 trials per goal
+    python recipes/evaluate.py --checkpoint=pretrained/sapien_64px/scaled_cql/snapshots/step_2000.pt \\
+        --ablation_checkpoint=pretrained/sapien_64px/noscale_cql/snapshots/step_2000.pt --env.backend=sapien \\
+        --eval.goals=paper --test_goals=edge_22deg,edge_19cm --eval.test_grid=true --eval.max_folds=4
+
+The checkpoint's net acts on ``--grid`` (default: the 8 x 3 training grid). ``--ablation_checkpoint``
+adds a second net (e.g. the no-scale ablation) on its own training grid. ``--eval.test_grid=true``
+adds a scaled net on the 16 x 5 test-time grid, on ``--eval.goals`` and on ``--test_goals`` (goals
+that need its bins; the 8 x 3 net is evaluated there beside it). ``--eval.goals=paper``: the paper's
+six goals.
 """
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from envs.goals import PAPER_GOALS
+from foldrl.action_grid import TEST_GRID
+from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
-from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
+from foldrl.pipeline import (
+    BASELINES,
+    EvalConfig,
+    baseline_policies,
+    check_eval,
+    eval_env,
+    evaluate_methods,
+    write_report,
+)
 from foldrl.policies import GreedyFoldPolicy
 from foldrl.settings import EnvConfig, GridConfig
 from foldrl.training import load_q
@@ -21,42 +39,62 @@ from foldrl.training import load_q
 
 @dataclass
 class EvaluateConfig:
-    checkpoint: str = ""
+    checkpoint: str = ""  # the trained net to evaluate (a checkpoint.pt or a snapshot)
+    ablation_checkpoint: str = ""  # a second net evaluated beside it on its own training grid (e.g. the no-scale one)
     env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
-    grid: GridConfig = field(default_factory=GridConfig)  # the grid to act on (test-time bins)
-    centre_bias: float = 4.0  # of the random baseline
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    out: str = "runs/evaluate"
+    grid: GridConfig = field(default_factory=GridConfig)  # the grid the checkpoint's net acts on (test-time bins)
+    centre_bias: float = 4.0  # direction bias of the random baseline (as in collection)
+    test_goals: tuple[str, ...] = ()  # goals for the nets alone, on --grid and (eval.test_grid) the 16 x 5 grid
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False))
+    out: str = "runs/evaluate"  # results.md / results.csv / iou_curves.png go here
+
+
+def _name(q, grid) -> str:
+    return f"{'scaled' if q.scaled else 'noscale'} {grid.rotations}x{len(grid.scales)}"
 
 
 def main(argv=None) -> int:
-    try:
+    def body():
         cfg = parse_config(EvaluateConfig(), argv, prog="recipes/evaluate.py")
         if not cfg.checkpoint:
             raise ConfigError("--checkpoint=PATH is required")
-        q = load_q(cfg.checkpoint).with_grid(cfg.grid.make())
+        if tuple(cfg.eval.goals) == ("paper",):
+            cfg.eval.goals = PAPER_GOALS
+        check_eval(cfg.eval)
+        check_eval(EvalConfig(goals=cfg.test_goals))
+        grid = cfg.grid.make()
+        q = load_q(cfg.checkpoint).with_grid(grid)
+        nets = [(_name(q, grid), q)]
+        if cfg.ablation_checkpoint:
+            other = load_q(cfg.ablation_checkpoint)
+            nets.append((_name(other, other.grid), other))
         if cfg.env.resolution == 0:
             cfg.env.resolution = q.geometry.resolution
-        if q.geometry.resolution != cfg.env.resolution:
-            raise ConfigError(
-                f"the checkpoint was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}"
-            )
-    except (ConfigError, ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    try:
+        for path, net in zip([cfg.checkpoint, cfg.ablation_checkpoint], [n for _, n in nets]):
+            if net.geometry.resolution != cfg.env.resolution:
+                raise ConfigError(f"{path} was trained at {net.geometry.resolution} px; set --env.resolution={net.geometry.resolution}")
+        test_grid = cfg.eval.test_grid and q.scaled
+        if cfg.eval.test_grid and not q.scaled:
+            raise ConfigError("--eval.test_grid=true needs a scaled checkpoint: the no-scale net acts only at its trained distances")
         env = eval_env(cfg.env, cfg.eval)
-        name = f"{'scaled' if q.scaled else 'noscale'} {cfg.grid.rotations}x{len(cfg.grid.scales)}"
-        policies = {name: lambda goal: GreedyFoldPolicy(q)}
+        policies = {name: (lambda net: lambda goal: GreedyFoldPolicy(net))(net) for name, net in nets}
+        test_policies = {nets[0][0]: policies[nets[0][0]]} if cfg.test_goals else {}
+        if test_grid:
+            fine = q.with_grid(TEST_GRID)
+            policies[_name(fine, TEST_GRID)] = test_policies[_name(fine, TEST_GRID)] = lambda goal: GreedyFoldPolicy(fine)
         if cfg.eval.baselines:
-            policies |= baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed)
+            policies |= baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, **{n: n in cfg.eval.baselines for n in BASELINES})
         methods = evaluate_methods(env, policies, cfg.eval)
-    except (ValueError, ConnectionError) as err:  # bad env settings; the hardware backend's server failing
-        print(f"error: {err}", file=sys.stderr)
-        return 3
-    header = f"Checkpoint `{cfg.checkpoint}` on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal."
-    print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
-    return 0
+        if test_policies:
+            extra = evaluate_methods(env, test_policies, EvalConfig(**{**vars(cfg.eval), "goals": cfg.test_goals}))
+            for name, res in extra.items():
+                methods[name] = {**methods[name], **res}
+        header = (f"`{cfg.checkpoint}`" + (f" and `{cfg.ablation_checkpoint}`" if cfg.ablation_checkpoint else "")
+                  + f" on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal, up to "
+                  f"{cfg.eval.max_folds} folds, evaluation seed {cfg.eval.seed}.")
+        print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
+
+    return run_recipe(body, kept="nothing is lost (an evaluation keeps no state)")
 
 
 if __name__ == "__main__":

@@ -16,12 +16,13 @@ import os
 
 from foldrl.cli import run_recipe
 from foldrl.config import parse_config
-from foldrl.experiment import EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
+from foldrl.experiment import EXPERIMENT_PRESET_HELP, EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
 
 
 def main(argv=None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    return run_recipe(lambda: run_experiment(parse_config(ExperimentConfig(), argv, EXPERIMENT_PRESETS, prog="recipes/experiment.py")))
+    return run_recipe(lambda: run_experiment(parse_config(ExperimentConfig(), argv, EXPERIMENT_PRESETS, prog="recipes/experiment.py",
+                                                                 preset_help=EXPERIMENT_PRESET_HELP)))
 
 
 if __name__ == "__main__":

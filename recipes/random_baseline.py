@@ -2,7 +2,7 @@
 and the grid oracle (each goal's program snapped to ``grid``, the bins a learned policy acts in).
 
     python recipes/random_baseline.py --env.resolution=64
-    python recipes/random_baseline.py --env.backend=sapien --env.resolution=64 --methods=grid_oracle --eval.max_folds=4
+    python recipes/random_baseline.py --env.backend=sapien --env.resolution=64 --eval.baselines=grid_oracle --eval.max_folds=4
 """
 
 from __future__ import annotations
@@ -12,7 +12,15 @@ from pathlib import Path
 
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
-from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
+from foldrl.pipeline import (
+    BASELINES,
+    EvalConfig,
+    baseline_policies,
+    check_eval,
+    eval_env,
+    evaluate_methods,
+    write_report,
+)
 from foldrl.settings import EnvConfig, GridConfig
 
 
@@ -20,23 +28,22 @@ from foldrl.settings import EnvConfig, GridConfig
 class RandomBaselineConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     grid: GridConfig = field(default_factory=GridConfig)
-    centre_bias: float = 4.0
-    methods: tuple[str, ...] = BASELINES  # any of random, oracle, grid_oracle
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    out: str = "runs/random_baseline"
+    centre_bias: float = 4.0  # direction bias of the random baseline (as in collection)
+    eval: EvalConfig = field(default_factory=EvalConfig)  # eval.baselines: which of random, oracle, grid_oracle
+    out: str = "runs/random_baseline"  # results.md / results.csv / iou_curves.png go here
 
 
 def main(argv=None) -> int:
     def body():
         cfg = parse_config(RandomBaselineConfig(), argv, prog="recipes/random_baseline.py")
-        unknown = [m for m in cfg.methods if m not in BASELINES]
-        if unknown or not cfg.methods:
-            raise ConfigError(f"--methods={','.join(cfg.methods)}: choose one or more of {','.join(BASELINES)}")
+        if not cfg.eval.baselines:
+            raise ConfigError(f"--eval.baselines is empty: choose one or more of {','.join(BASELINES)}")
+        check_eval(cfg.eval)
         env = eval_env(cfg.env, cfg.eval)
         policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed,
-                                     **{m: m in cfg.methods for m in BASELINES})
+                                     **{m: m in cfg.eval.baselines for m in BASELINES})
         methods = evaluate_methods(env, policies, cfg.eval)
-        header = (f"Baselines ({', '.join(cfg.methods)}) on `{cfg.env.backend}` at {cfg.env.resolution} px, grid "
+        header = (f"Baselines ({', '.join(cfg.eval.baselines)}) on `{cfg.env.backend}` at {cfg.env.resolution} px, grid "
                   f"{cfg.grid.rotations}x{len(cfg.grid.scales)}, {cfg.eval.trials} trials per goal, up to {cfg.eval.max_folds} folds.")
         print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
 

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from foldrl.config import ConfigError, config_to_dict, parse_config
@@ -38,6 +40,26 @@ def test_help_lists_the_values_a_run_would_use(capsys):
         parse_config(CollectConfig(), ["--help", "--preset=cpu", "--size=40"], COLLECT_PRESETS, prog="collect.py")
     assert stop.value.code == 0
     out = capsys.readouterr().out
-    assert "presets: paper, cpu" in out and "  --env.resolution=64\n" in out and "  --size=40\n" in out
+    assert "\n  paper\n  cpu\n" in out  # the presets (no descriptions given here)
+    assert re.search(r"\n  --env.resolution=64 +image side", out) and re.search(r"\n  --size=40 +transitions", out)
     with pytest.raises(ConfigError, match="unknown config key --sizes"):  # a bad flag is named even beside --help
         parse_config(CollectConfig(), ["--help", "--sizes=40"], COLLECT_PRESETS)
+
+
+def test_help_explains_every_setting_and_preset_and_hides_what_the_recipe_sets(capsys):
+    from foldrl.pipeline import PIPELINE_FIXED, PIPELINE_PRESET_HELP, PIPELINE_PRESETS, PipelineConfig
+
+    with pytest.raises(SystemExit):
+        parse_config(PipelineConfig(), ["--help"], PIPELINE_PRESETS, preset_help=PIPELINE_PRESET_HELP, fixed=PIPELINE_FIXED)
+    text = capsys.readouterr().out
+    settings = [line for line in text.splitlines() if line.startswith("  --")]
+    undescribed = [line for line in settings if "  " not in line.strip()]
+    assert settings and not undescribed, undescribed  # every key has its description
+    assert "--train.steps=20000" in text and "gradient steps" in text
+    for name in PIPELINE_PRESETS:
+        assert f"  {name:<10} {PIPELINE_PRESET_HELP[name]}" in text
+    assert "--train.out=" not in text and "--train.dataset=" not in text
+    with pytest.raises(ConfigError, match=r"--train.out cannot be set here: .*set --out"):
+        parse_config(PipelineConfig(), ["--train.out=x"], PIPELINE_PRESETS, fixed=PIPELINE_FIXED)
+    with pytest.raises(ConfigError, match=r"unknown config key --train.stpes \(in train\); did you mean --train.steps"):
+        parse_config(PipelineConfig(), ["--train.stpes=3"], PIPELINE_PRESETS)

@@ -9,8 +9,18 @@ from tensordict import TensorDict
 from envs import FoldStatus, ResetMode, SuccessMeasure, make_env, reset_request
 from envs.appearance import locate_flat_towel
 from envs.goals import (
-    EDGE_INSET, GOALS, PAPER_GOALS, TEST_TIME_GOALS, Fold, FoldProgram, GoalProgramFailed, double_triangle, get_goal, make_goal,
-    run_program, save_goal_sheet,
+    EDGE_INSET,
+    GOALS,
+    PAPER_GOALS,
+    TEST_TIME_GOALS,
+    Fold,
+    FoldProgram,
+    GoalProgramFailed,
+    double_triangle,
+    get_goal,
+    make_goal,
+    run_program,
+    save_goal_sheet,
 )
 from foldrl.success_calibration import calibrate_success
 
@@ -259,7 +269,7 @@ def test_double_triangle_second_pick_moves_along_its_crease(env):
     goal. The goal library holds the default; a pick outside the triangle is refused by name."""
     assert double_triangle() == GOALS["double_triangle"]
     half_diagonal = 0.15 * math.sqrt(2)
-    tip = double_triangle(EDGE_INSET, 0.0).folds[1]  # the program before 2026-12-17: at the tip
+    tip = double_triangle(EDGE_INSET, 0.0).folds[1]  # at the tip, on the first crease
     r = (half_diagonal - EDGE_INSET) / math.sqrt(2)
     assert tip.pick == pytest.approx((r, r)) and tip.distance == pytest.approx(2 * (half_diagonal - EDGE_INSET))
     goal = run_program(env, "double_triangle").pixels

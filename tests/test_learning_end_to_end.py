@@ -6,7 +6,6 @@ clear margin. The numbers are measured and printed, not fixed: the assertion is 
 
 import os
 
-
 from foldrl.config import parse_config
 from foldrl.pipeline import PIPELINE_PRESETS, PipelineConfig, run_pipeline
 

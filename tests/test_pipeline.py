@@ -102,15 +102,24 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     # evaluate the checkpoint on another grid; the no-scale ablation refuses untrained distances
     ev = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
                "--grid.rotations=16", "--eval.trials=1", "--eval.max_folds=1", "--eval.goals=triangle",
-               "--eval.baselines=false", f"--out={tmp_path / 'ev'}", "--eval.progress=false"])
+               "--eval.baselines=", f"--out={tmp_path / 'ev'}", "--eval.progress=false"])
     assert ev.returncode == 0, ev.stderr
     assert "scaled 16x3" in (tmp_path / "ev" / "results.md").read_text()
+    # the model card's command: both nets, the 16x5 grid on the test-time goals, every baseline, one table
+    card = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}",
+                 f"--ablation_checkpoint={out / 'train_noscale' / 'checkpoint.pt'}", "--eval.goals=triangle",
+                 "--test_goals=edge_22deg", "--eval.test_grid=true", "--eval.trials=1", "--eval.max_folds=1",
+                 f"--out={tmp_path / 'card'}", "--eval.progress=false"])
+    assert card.returncode == 0, card.stderr
+    table = (tmp_path / "card" / "results.md").read_text()
+    assert "| goal | scaled 8x3 | noscale 8x3 | scaled 16x5 | random | oracle | grid_oracle |" in table
+    assert re.search(r"\| edge_22deg \| [01]/1 \| n/a \| [01]/1 \| n/a \| n/a \| n/a \|", table), table
 
 
 def test_noscale_pipeline_and_its_grid_limit(tmp_path):
     out, data = tmp_path / "run", tmp_path / "data"
     res = _run(["recipes/dqn_noscale.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}",
-                "--eval.baselines=false", "--eval.ablation=false", *QUIET])
+                "--eval.baselines=", "--eval.ablation=false", *QUIET])
     assert res.returncode == 0, res.stdout + res.stderr
     assert " noscale |" in (out / "results.md").read_text() and "16x5" not in (out / "results.md").read_text()
     bad = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
@@ -125,6 +134,15 @@ def test_recipes_name_bad_settings():
     assert res.returncode == 2 and "--checkpoint=PATH is required" in res.stderr
 
 
+def test_unknown_goals_and_baselines_are_refused_before_any_work(tmp_path):
+    out, data = tmp_path / "run", tmp_path / "data"
+    for bad, message in (("--eval.baselines=random,orcale", "--eval.baselines: unknown baseline(s) ['orcale']"),
+                         ("--eval.goals=triangel", "--eval.goals: unknown goal(s) ['triangel']")):
+        res = _run(["recipes/dqn_scaled.py", "--preset=tiny", bad, f"--out={out}", f"--collect.out={data}", *QUIET], timeout=120)
+        assert res.returncode == 2 and message in res.stderr, res.stderr
+        assert not out.exists() and not data.exists()
+
+
 def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path):
     """./run.sh's preset ``sapien`` end to end on SAPIEN + Newton, shrunk: 6 robot folds, 4 steps, one goal."""
     out, data = tmp_path / "run", tmp_path / "data"
@@ -134,15 +152,44 @@ def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path
     config = json.loads((out / "config.json").read_text())
     assert config["collect"]["env"]["backend"] == "sapien" and config["collect"]["env"]["resolution"] == 64
     assert config["eval"]["ablation"] is False and config["eval"]["test_grid"] is False
+    assert config["train"]["cql_weight"] == 0.3 and config["collect"]["out"] == str(data)
     meta = json.loads((data / "metadata.json").read_text())
     assert meta["settings"]["env"]["backend"] == "sapien" and meta["settings"]["size"] == 6
     physics = meta["sessions"][0]["physics"]  # the simulator's own settings are recorded with the data
     assert physics["cloth"] == json.loads(json.dumps(asdict(ClothConfig())))
     assert physics["move_time"] == 0.9 and physics["grasp_radius"] == 0.016
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["results"]) == {"scaled", "random", "oracle", "grid_oracle"} and summary["train_steps"] == 4
+    assert set(summary["results"]) == {"scaled", "random", "grid_oracle"} and summary["train_steps"] == 4
     assert "| small_inward |" in (out / "results.md").read_text()
     assert cv2.imread(str(out / "heatmap_small_inward.png")) is not None
+    assert cv2.imread(str(out / "train" / "loss_curve.png")) is not None
+
+
+def test_the_main_job_starts_from_the_committed_dataset_without_touching_it():
+    """The preset's collection stage finds the committed 300-fold dataset complete: nothing is
+    collected, appended or rewritten, byte for byte."""
+    import hashlib
+
+    from foldrl.collection import collect
+    from foldrl.config import parse_config
+    from foldrl.pipeline import PIPELINE_PRESETS, PipelineConfig
+
+    cfg = parse_config(PipelineConfig(), ["--preset=sapien", "--collect.progress=false"], PIPELINE_PRESETS)
+    folder = ROOT / cfg.collect.out
+    assert folder == ROOT / "datasets" / "random_sapien_64px_300"
+
+    def digest():
+        return {p.relative_to(folder): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+    before = digest()
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        result = collect(cfg.collect)
+    finally:
+        os.chdir(cwd)
+    assert result.complete and result.collected_now == 0 and result.transitions == 300
+    assert digest() == before
 
 
 def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path):
@@ -154,8 +201,8 @@ def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path
     assert "| goal | random | oracle | grid_oracle |" in table and re.search(r"\| triangle \| [0-2]/2 \| [0-2]/2 \| [0-2]/2 \|", table), table
     bad = _run([*args, "--eval.trials=0"])
     assert bad.returncode == 2 and "error: trials and max_folds must be >= 1, got 0" in bad.stderr and "Traceback" not in bad.stderr
-    one = _run([*args, "--eval.trials=1", "--methods=grid_oracle", f"--out={tmp_path / 'go'}"])
+    one = _run([*args, "--eval.trials=1", "--eval.baselines=grid_oracle", f"--out={tmp_path / 'go'}"])
     assert one.returncode == 0, one.stderr
     assert "| goal | grid_oracle |" in (tmp_path / "go" / "results.md").read_text()
-    typo = _run([*args, "--methods=grid_orcale"])
-    assert typo.returncode == 2 and "--methods=grid_orcale: choose one or more of random,oracle,grid_oracle" in typo.stderr
+    typo = _run([*args, "--eval.baselines=grid_orcale"])
+    assert typo.returncode == 2 and "--eval.baselines: unknown baseline(s) ['grid_orcale']" in typo.stderr

@@ -101,12 +101,9 @@ def test_a_real_fold_moves_the_mask_the_way_the_fold_says(sim):
 
 def test_a_two_layer_flap_follows_the_fingers_without_stretching(sim):
     """The double triangle's second fold carries a two-layer flap 33 cm, pinched near its tip. With
-    3.33 ms substeps and 4 VBD iterations (the defaults before 2026-12-15) the edges there stretched to
-    1.84x behind the fingers and the flap sprang back short after the release; the default 1.67 ms x 3
-    keeps them within 1.2x (measured 1.19-1.20 with the pick at the tip, 1.14 with today's pick). A new
-    grasp starts the peak afresh.
-    Both picks lie on the fabric: the second one, picked on the first fold's crease before 2026-12-17,
-    snapped 1.1-2.5 cm."""
+    3.33 ms substeps and 4 VBD iterations the edges there stretch to 1.8x behind the fingers and the
+    flap springs back short after the release; the default 1.67 ms x 3 keeps them within 1.2x. A new
+    grasp starts the peak afresh. Both picks lie on the fabric, so neither snaps."""
     snapped = sim.events["snapped_picks"]
     result = run_program(sim, "double_triangle")
     assert result.statuses == [FoldStatus.OK, FoldStatus.OK]
@@ -297,9 +294,8 @@ def test_state_round_trip_reproduces_the_picture(sim):
     sim.set_state(saved)
     again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
     assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
-    # a state saved under other cloth settings is refused, naming them: here one saved with the defaults
-    # before 2026-12-15 (3.33 ms x 4), before the free schedule, the detection or the truncation setting
-    # existed (its free frames were stepped like held ones, its truncation ran after every colour)
+    # a state saved under other cloth settings is refused, naming them: here one saved with 3.33 ms x 4
+    # and without the free schedule, the detection or the truncation settings (an older format)
     old = copy.deepcopy(saved)
     old["fabric"]["towel"]["config"].update(substep=1 / 300, substeps_per_frame=10, iterations=4)
     for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection",
