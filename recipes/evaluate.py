@@ -5,13 +5,12 @@
     # the model card's table (pretrained/README.md): every column, 10 trials per goal
     python recipes/evaluate.py --checkpoint=pretrained/sapien_64px/scaled_cql/snapshots/step_2000.pt \\
         --ablation_checkpoint=pretrained/sapien_64px/noscale_cql/snapshots/step_2000.pt --env.backend=sapien \\
-        --eval.goals=paper --test_goals=edge_22deg,edge_19cm --eval.test_grid=true --eval.max_folds=4
+        --eval.goals=paper --test_goals=edge_22deg,edge_19cm --eval.max_folds=4
 
-The checkpoint's net acts on ``--grid`` (default: the 8 x 3 training grid). ``--ablation_checkpoint``
-adds a second net (e.g. the no-scale ablation) on its own training grid. ``--eval.test_grid=true``
-adds a scaled net on the 16 x 5 test-time grid, on ``--eval.goals`` and on ``--test_goals`` (goals
-that need its bins; the 8 x 3 net is evaluated there beside it). ``--eval.goals=paper``: the paper's
-six goals.
+The checkpoint's net acts on ``--grid`` (default: the 8 x 3 training grid) on ``--eval.goals``
+(``paper``: the paper's six), beside the baselines. ``--ablation_checkpoint`` adds a second net (e.g.
+the no-scale ablation) on its own training grid. ``--test_goals`` are goals that need bins absent
+from training: the scaled net is evaluated there on ``--grid`` and on the 16 x 5 test-time grid.
 """
 
 from __future__ import annotations
@@ -44,8 +43,8 @@ class EvaluateConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
     grid: GridConfig = field(default_factory=GridConfig)  # the grid the checkpoint's net acts on (test-time bins)
     centre_bias: float = 4.0  # direction bias of the random baseline (as in collection)
-    test_goals: tuple[str, ...] = ()  # goals for the nets alone, on --grid and (eval.test_grid) the 16 x 5 grid
-    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False))
+    test_goals: tuple[str, ...] = ()  # goals the scaled net alone is evaluated on, on --grid and on the 16 x 5 grid
+    eval: EvalConfig = field(default_factory=EvalConfig)
     out: str = "runs/evaluate"  # results.md / results.csv / iou_curves.png go here
 
 
@@ -73,22 +72,21 @@ def main(argv=None) -> int:
         for path, net in zip([cfg.checkpoint, cfg.ablation_checkpoint], [n for _, n in nets]):
             if net.geometry.resolution != cfg.env.resolution:
                 raise ConfigError(f"{path} was trained at {net.geometry.resolution} px; set --env.resolution={net.geometry.resolution}")
-        test_grid = cfg.eval.test_grid and q.scaled
-        if cfg.eval.test_grid and not q.scaled:
-            raise ConfigError("--eval.test_grid=true needs a scaled checkpoint: the no-scale net acts only at its trained distances")
+        if cfg.test_goals and not q.scaled:
+            raise ConfigError("--test_goals needs a scaled checkpoint: the no-scale net acts only at its trained distances")
         env = eval_env(cfg.env, cfg.eval)
         policies = {name: (lambda net: lambda goal: GreedyFoldPolicy(net))(net) for name, net in nets}
-        test_policies = {nets[0][0]: policies[nets[0][0]]} if cfg.test_goals else {}
-        if test_grid:
+        test_policies = {}
+        if cfg.test_goals:
             fine = q.with_grid(TEST_GRID)
-            policies[_name(fine, TEST_GRID)] = test_policies[_name(fine, TEST_GRID)] = lambda goal: GreedyFoldPolicy(fine)
+            test_policies = {nets[0][0]: policies[nets[0][0]], _name(fine, TEST_GRID): lambda goal: GreedyFoldPolicy(fine)}
         if cfg.eval.baselines:
             policies |= baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, **{n: n in cfg.eval.baselines for n in BASELINES})
         methods = evaluate_methods(env, policies, cfg.eval)
         if test_policies:
             extra = evaluate_methods(env, test_policies, EvalConfig(**{**vars(cfg.eval), "goals": cfg.test_goals}))
             for name, res in extra.items():
-                methods[name] = {**methods[name], **res}
+                methods[name] = {**methods.get(name, {}), **res}
         header = (f"`{cfg.checkpoint}`" + (f" and `{cfg.ablation_checkpoint}`" if cfg.ablation_checkpoint else "")
                   + f" on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal, up to "
                   f"{cfg.eval.max_folds} folds, evaluation seed {cfg.eval.seed}.")

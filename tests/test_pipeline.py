@@ -108,12 +108,13 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     # the model card's command: both nets, the 16x5 grid on the test-time goals, every baseline, one table
     card = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}",
                  f"--ablation_checkpoint={out / 'train_noscale' / 'checkpoint.pt'}", "--eval.goals=triangle",
-                 "--test_goals=edge_22deg", "--eval.test_grid=true", "--eval.trials=1", "--eval.max_folds=1",
+                 "--test_goals=edge_22deg", "--eval.trials=1", "--eval.max_folds=1",
                  f"--out={tmp_path / 'card'}", "--eval.progress=false"])
     assert card.returncode == 0, card.stderr
     table = (tmp_path / "card" / "results.md").read_text()
-    assert "| goal | scaled 8x3 | noscale 8x3 | scaled 16x5 | random | oracle | grid_oracle |" in table
-    assert re.search(r"\| edge_22deg \| [01]/1 \| n/a \| [01]/1 \| n/a \| n/a \| n/a \|", table), table
+    assert "| goal | scaled 8x3 | noscale 8x3 | random | oracle | grid_oracle | scaled 16x5 |" in table
+    assert re.search(r"\| triangle \| [01]/1 \| [01]/1 \| [01]/1 \| [01]/1 \| [01]/1 \| n/a \|", table), table
+    assert re.search(r"\| edge_22deg \| [01]/1 \| n/a \| n/a \| n/a \| n/a \| [01]/1 \|", table), table
 
 
 def test_noscale_pipeline_and_its_grid_limit(tmp_path):
