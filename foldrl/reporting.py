@@ -16,6 +16,16 @@ from foldrl.evaluation import GoalEvaluation, pad_iou_curves  # noqa: E402
 __all__ = ["plot_iou_curves", "save_rollout_gif", "heatmap_overlay", "save_heatmap_figure", "plot_loss_curve"]
 
 
+def _save(fig, path: str | Path) -> Path:
+    """Lay out, write (making the folder) and close a figure."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_iou_curves(methods: dict[str, dict[str, GoalEvaluation]], path: str | Path) -> Path:
     """One panel per goal: mean IoU (and min-max band) against folds made, one line per method."""
     goals = list(dict.fromkeys(g for res in methods.values() for g in res))
@@ -42,12 +52,7 @@ def plot_iou_curves(methods: dict[str, dict[str, GoalEvaluation]], path: str | P
     for ax in list(axes.flat)[len(goals):]:
         ax.axis("off")
     axes[0, 0].set_ylabel("mask IoU with the goal")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def save_rollout_gif(frames: list[np.ndarray], goal: np.ndarray, path: str | Path, seconds_per_frame: float = 0.8) -> Path:
@@ -95,12 +100,7 @@ def save_heatmap_figure(path: str | Path, pixels: np.ndarray, heatmap: np.ndarra
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_loss_curve(losses_csv: str | Path, path: str | Path, window: int = 50) -> Path:
@@ -122,9 +122,4 @@ def plot_loss_curve(losses_csv: str | Path, path: str | Path, window: int = 50) 
     bottom.set_xlabel("training step")
     bottom.set_ylabel("batch mean")
     bottom.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
