@@ -21,7 +21,7 @@ import sys
 import typing
 from typing import Any, Mapping, Sequence
 
-__all__ = ["ConfigError", "parse_config", "config_to_dict", "config_help", "apply_overrides"]
+__all__ = ["ConfigError", "parse_config", "config_to_dict", "flat_config", "config_help", "apply_overrides"]
 
 
 class ConfigError(ValueError):
@@ -60,14 +60,6 @@ def field_descriptions(cls) -> dict[str, str]:
                 out[match.group(1)] = text
         above = []
     return out
-
-
-def _all_keys(cfg, prefix: str = "") -> list[str]:
-    keys = []
-    for name, (_, _) in _fields(type(cfg)).items():
-        value = getattr(cfg, name)
-        keys += _all_keys(value, f"{prefix}{name}.") if dataclasses.is_dataclass(value) else [f"{prefix}{name}"]
-    return keys
 
 
 def _parse_value(key: str, text: str, kind) -> Any:
@@ -111,7 +103,7 @@ def apply_overrides(cfg, overrides: Mapping[str, Any]):
             fields = _fields(type(node))
             if part not in fields:
                 path = ".".join(parts[:i])
-                close = difflib.get_close_matches(key, _all_keys(cfg), n=3, cutoff=0.6)
+                close = difflib.get_close_matches(key, list(flat_config(cfg)), n=3, cutoff=0.6)
                 hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else f"; valid: {', '.join(sorted(fields))}"
                 raise ConfigError(f"unknown config key --{key}" + (f" (in {path})" if path else "") + hint)
             kind, _ = fields[part]
@@ -135,6 +127,21 @@ def config_to_dict(cfg) -> dict[str, Any]:
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def flat_config(cfg) -> dict:
+    """``{"collect.env.backend": "ideal", ...}``: every setting under the dotted key the command line and sweeps use."""
+    out = {}
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            else:
+                out[f"{prefix}{k}"] = v
+
+    walk(config_to_dict(cfg), "")
     return out
 
 

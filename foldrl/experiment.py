@@ -34,10 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from foldrl.collection import collect
-from foldrl.config import apply_overrides, config_to_dict
+from foldrl.config import apply_overrides, config_to_dict, flat_config
 from foldrl.evaluation import pad_iou_curves
-from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, write_report
-from foldrl.policies import GreedyFoldPolicy
+from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, greedy_policy, write_report
 from foldrl.settings import CollectConfig, GridConfig
 from foldrl.training import TrainConfig, load_q, train
 
@@ -67,21 +66,6 @@ EXPERIMENT_PRESETS = {
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
 }
-
-
-def flat_config(cfg) -> dict:
-    """``{"collect.env.backend": "ideal", ...}``: the dotted keys the command line and sweeps use."""
-    out = {}
-
-    def walk(d: dict, prefix: str) -> None:
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(v, f"{prefix}{k}.")
-            else:
-                out[f"{prefix}{k}"] = v
-
-    walk(config_to_dict(cfg), "")
-    return out
 
 
 def _sweep_overrides(run, cfg) -> ExperimentConfig:
@@ -128,12 +112,11 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             q = load_q(out / "train" / "checkpoint.pt", compute=cfg.train.compute)
             if test_grid.as_dict() != train_grid.as_dict():
                 q = q.with_grid(test_grid)  # the no-scale ablation refuses distances it was not trained on
-            policies = {cfg.method: lambda goal: GreedyFoldPolicy(q)}
+            policies = {cfg.method: greedy_policy(q)}
         else:
             # the random policy folds in the training bins; the grid oracle in the evaluated grid's
             grid = test_grid if cfg.method == "grid_oracle" else train_grid
-            policies = baseline_policies(env, grid, cfg.collect.centre_bias, cfg.eval.seed, random=cfg.method == "random",
-                                         oracle=cfg.method == "oracle", grid_oracle=cfg.method == "grid_oracle")
+            policies = baseline_policies(env, grid, cfg.collect.centre_bias, cfg.eval.seed, (cfg.method,))
         methods = evaluate_methods(env, policies, cfg.eval)
         env.close()
         header = (f"`{cfg.method}` on `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; train grid "

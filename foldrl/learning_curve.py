@@ -252,7 +252,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
         for name in baselines:
             if grid is None:
                 grid = load_q(next(iter(snapshot_steps(runs[0]).values()))).grid
-            make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, **{b: b == name for b in BASELINES})[name]
+            make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, (name,))[name]
             _write_json(out / "baselines" / f"{name}.json",
                         {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
     finally:

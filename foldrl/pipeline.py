@@ -35,7 +35,7 @@ from foldrl.settings import CollectConfig
 from foldrl.training import TrainConfig, load_q, train
 
 __all__ = [
-    "BASELINES", "EvalConfig", "check_eval", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "eval_env", "evaluate_methods",
+    "BASELINES", "EvalConfig", "check_eval", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "greedy_policy", "eval_env", "evaluate_methods",
     "run_pipeline", "write_report",
 ]
 
@@ -96,7 +96,8 @@ PIPELINE_FIXED = {
 }
 
 
-def _greedy(q: PixelQ):
+def greedy_policy(q: PixelQ):
+    """The greedy policy of ``q`` as a policy factory per goal (the goal is in the observation)."""
     return lambda goal: GreedyFoldPolicy(q)
 
 
@@ -115,18 +116,16 @@ def check_eval(cfg: EvalConfig) -> None:
         raise ValueError(f"--eval.baselines: unknown baseline(s) {unknown}; choose from {list(BASELINES)} (empty: none)")
 
 
-def baseline_policies(env, grid, centre_bias: float, seed: int, random: bool = True, oracle: bool = True,
-                      grid_oracle: bool = True) -> dict:
-    """The random data-collection policy, the program oracle and the grid oracle (the program snapped
-    to ``grid``, the learned policy's bins), as policy factories per goal."""
-    policies = {}
-    if random:
-        policies["random"] = lambda goal: RandomFoldPolicy(grid, centre_bias, seed=seed)
-    if oracle:
-        policies["oracle"] = lambda goal: OracleProgramPolicy(env, goal)
-    if grid_oracle:
-        policies["grid_oracle"] = lambda goal: OracleProgramPolicy(env, goal, grid)
-    return policies
+def baseline_policies(env, grid, centre_bias: float, seed: int, names=BASELINES) -> dict:
+    """The baselines ``names`` (in the order of ``BASELINES``): the random data-collection policy, the
+    program oracle and the grid oracle (the program snapped to ``grid``, the learned policy's bins),
+    as policy factories per goal."""
+    makers = {
+        "random": lambda goal: RandomFoldPolicy(grid, centre_bias, seed=seed),
+        "oracle": lambda goal: OracleProgramPolicy(env, goal),
+        "grid_oracle": lambda goal: OracleProgramPolicy(env, goal, grid),
+    }
+    return {name: makers[name] for name in BASELINES if name in names}
 
 
 def evaluate_methods(env, policies: dict, cfg: EvalConfig, goals_pixels: dict | None = None) -> dict[str, dict[str, GoalEvaluation]]:
@@ -171,16 +170,15 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
     trained, q = train_method(method, "train")
 
     env = eval_env(cfg.collect.env, cfg.eval)
-    policies = {method: _greedy(q)}
+    policies = {method: greedy_policy(q)}
     if q.scaled and cfg.eval.test_grid:
-        policies[f"{method} 16x5"] = _greedy(q.with_grid(TEST_GRID))
+        policies[f"{method} 16x5"] = greedy_policy(q.with_grid(TEST_GRID))
     other = "noscale" if method == "scaled" else "scaled"
     if cfg.eval.ablation:
         trained_other, q_other = train_method(other, f"train_{other}")
-        policies[other] = _greedy(q_other)
+        policies[other] = greedy_policy(q_other)
     if cfg.eval.baselines:
-        policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed,
-                                      **{name: name in cfg.eval.baselines for name in BASELINES})
+        policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed, cfg.eval.baselines)
     methods = evaluate_methods(env, policies, cfg.eval)
     header = (
         f"Backend `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; dataset {data.transitions} random folds "

@@ -23,15 +23,14 @@ from foldrl.action_grid import TEST_GRID
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
 from foldrl.pipeline import (
-    BASELINES,
     EvalConfig,
     baseline_policies,
     check_eval,
     eval_env,
     evaluate_methods,
+    greedy_policy,
     write_report,
 )
-from foldrl.policies import GreedyFoldPolicy
 from foldrl.settings import EnvConfig, GridConfig
 from foldrl.training import load_q
 
@@ -75,13 +74,13 @@ def main(argv=None) -> int:
         if cfg.test_goals and not q.scaled:
             raise ConfigError("--test_goals needs a scaled checkpoint: the no-scale net acts only at its trained distances")
         env = eval_env(cfg.env, cfg.eval)
-        policies = {name: (lambda net: lambda goal: GreedyFoldPolicy(net))(net) for name, net in nets}
+        policies = {name: greedy_policy(net) for name, net in nets}
         test_policies = {}
         if cfg.test_goals:
             fine = q.with_grid(TEST_GRID)
-            test_policies = {nets[0][0]: policies[nets[0][0]], _name(fine, TEST_GRID): lambda goal: GreedyFoldPolicy(fine)}
+            test_policies = {nets[0][0]: policies[nets[0][0]], _name(fine, TEST_GRID): greedy_policy(fine)}
         if cfg.eval.baselines:
-            policies |= baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, **{n: n in cfg.eval.baselines for n in BASELINES})
+            policies |= baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, cfg.eval.baselines)
         methods = evaluate_methods(env, policies, cfg.eval)
         if test_policies:
             extra = evaluate_methods(env, test_policies, EvalConfig(**{**vars(cfg.eval), "goals": cfg.test_goals}))

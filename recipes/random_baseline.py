@@ -40,8 +40,7 @@ def main(argv=None) -> int:
             raise ConfigError(f"--eval.baselines is empty: choose one or more of {','.join(BASELINES)}")
         check_eval(cfg.eval)
         env = eval_env(cfg.env, cfg.eval)
-        policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed,
-                                     **{m: m in cfg.eval.baselines for m in BASELINES})
+        policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, cfg.eval.baselines)
         methods = evaluate_methods(env, policies, cfg.eval)
         header = (f"Baselines ({', '.join(cfg.eval.baselines)}) on `{cfg.env.backend}` at {cfg.env.resolution} px, grid "
                   f"{cfg.grid.rotations}x{len(cfg.grid.scales)}, {cfg.eval.trials} trials per goal, up to {cfg.eval.max_folds} folds.")
