@@ -1,9 +1,10 @@
 """How every recipe ends: its exit code and a one-line message instead of a traceback.
 
-* bad settings or input (``ConfigError``, ``DatasetSettingsError``, ``FileExistsError``, any other
-  ``ValueError``, e.g. a goal that cannot be made): ``error: ...``, exit 2;
+* bad settings or input (``ConfigError``, ``DatasetSettingsError``, a damaged dataset, a file that
+  is not a checkpoint, a file where a folder belongs, any other ``ValueError``, e.g. a goal that
+  cannot be made): ``error: ...``, exit 2;
 * the fold server gone or refusing (``ConnectionError``, the hardware backend): exit 3;
-* Ctrl-C: exit 130.
+* Ctrl-C or SIGTERM: exit 130.
 
 In the last two cases nothing collected is lost, and the message says what is kept and that
 running the same command resumes.
@@ -14,14 +15,18 @@ from __future__ import annotations
 import sys
 from typing import Callable
 
+from foldrl.interrupts import terminate_as_interrupt
+
 __all__ = ["run_recipe"]
 
 
-def run_recipe(body: Callable[[], object], kept: str = "the dataset and the last checkpoint are saved") -> int:
+def run_recipe(body: Callable[[], object], kept: str = "the dataset, the last checkpoint and every finished evaluation trial are saved") -> int:
     """Run ``body`` (parse the settings, do the work, print the result); return the exit code."""
+    terminate_as_interrupt()
     try:
         body()
-    except (FileExistsError, ValueError) as err:  # ConfigError and DatasetSettingsError are ValueErrors
+    except (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError, ValueError) as err:
+        # ConfigError, DatasetSettingsError, CheckpointError and DatasetDamagedError are ValueErrors
         print(f"error: {err}", file=sys.stderr)
         return 2
     except ConnectionError as err:

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from envs.camera import CameraModel
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
+from foldrl.config import check_output_folder
 from foldrl.dataset import FoldDataset, describe_differences
 from foldrl.policies import RandomFoldPolicy
 from foldrl.settings import CollectConfig
@@ -95,7 +96,10 @@ def collect(cfg: CollectConfig) -> CollectResult:
         raise ValueError(
             f"size, soft_reset_every and workers must be >= 1, got {cfg.size}, {cfg.soft_reset_every}, {cfg.workers}"
         )
+    cfg.env.check()
+    cfg.grid.make()  # raises on bad bins
     out = Path(cfg.output_dir())
+    check_output_folder(out)
     with _exclusive(out.parent / f".{out.name}.lock"):
         return _collect(cfg)
 

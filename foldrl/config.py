@@ -19,9 +19,11 @@ import inspect
 import re
 import sys
 import typing
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-__all__ = ["ConfigError", "parse_config", "config_to_dict", "flat_config", "config_help", "apply_overrides"]
+__all__ = ["ConfigError", "parse_config", "config_to_dict", "flat_config", "config_help", "apply_overrides",
+           "check_output_folder"]
 
 
 class ConfigError(ValueError):
@@ -30,6 +32,16 @@ class ConfigError(ValueError):
 
 _TRUE = {"1", "true", "yes", "on"}
 _FALSE = {"0", "false", "no", "off"}
+
+
+def check_output_folder(path, setting: str = "--out") -> None:
+    """Refuse an output folder that is a file, or lies under one, before any work starts."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"{setting}={path}: {p} is a file, not a folder; choose another output folder")
+            return
 
 
 def _fields(cls) -> dict[str, tuple[Any, dataclasses.Field]]:

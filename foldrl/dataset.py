@@ -12,6 +12,14 @@ One record per transition (keys):
     rotation_index int64[1], scale_index int64[1]        the bins the policy used (-1: none)
     fold_count int64[1]                                  folds since the last reset
     next/pixels, next/fabric_mask, next/fold_status      observation after the fold, FoldStatus
+    checksum int64[1]                                    BLAKE2b (8 bytes) of the fields above
+
+Integrity: training and evaluation open a dataset read-only (copy-on-write memory maps: nothing
+they do reaches the files). Every open checks each data file's size against the storage's own
+record of shapes and dtypes, refusing a truncated or over-long file by name, and verifies every
+committed transition's checksum; damaged transitions are named by index and either stop the run
+or, with ``damaged="skip"``, are left out of training. Nothing is ever padded or rewritten except
+by collection appending.
 
 Crash safety: rows are written into the memory map first, then the storage length is committed
 with an atomic file replace. A process killed at any point leaves every committed transition
@@ -21,7 +29,9 @@ duplicated. Settings are fixed at creation; opening with other settings is refus
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import platform
 import tempfile
@@ -30,17 +40,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase, is_tensor_collection
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
 
 from envs import FoldStatus
 
 UNUSABLE_STATUSES = (FoldStatus.SIM_UNSTABLE, FoldStatus.ROBOT_ERROR, FoldStatus.ABORTED)
 
-__all__ = ["FoldDataset", "DatasetSettingsError", "RECORD_KEYS", "describe_differences", "software_versions"]
+__all__ = ["FoldDataset", "DatasetSettingsError", "DatasetDamagedError", "RECORD_KEYS", "DAMAGED_CHOICES",
+           "describe_differences", "software_versions", "transition_checksums"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a checksum per transition
 RECORD_KEYS = (
     "pixels",
     "fabric_mask",
@@ -54,8 +65,56 @@ RECORD_KEYS = (
 )
 
 
+DAMAGED_CHOICES = ("stop", "skip")
+
+
 class DatasetSettingsError(ValueError):
     """The dataset on disk was made with other settings than the ones asked for."""
+
+
+class DatasetDamagedError(ValueError):
+    """A data file of the dataset has the wrong size, or transitions fail their checksum."""
+
+
+def transition_checksums(records: TensorDictBase) -> torch.Tensor:
+    """One BLAKE2b digest (8 bytes, as int64) per transition of ``records`` ``[N]``, over the bytes of
+    every field of ``RECORD_KEYS`` in that order."""
+    fields = [records.get(k).contiguous().view(len(records), -1).view(torch.uint8).numpy() for k in RECORD_KEYS]
+    out = torch.empty(len(records), 1, dtype=torch.int64)
+    for i in range(len(records)):
+        h = hashlib.blake2b(digest_size=8)
+        for f in fields:
+            h.update(f[i])
+        out[i, 0] = int.from_bytes(h.digest(), "little", signed=True)
+    return out
+
+
+def _check_file_sizes(storage_dir: Path) -> None:
+    """Refuse a storage whose ``*.memmap`` files are not the size its ``meta.json`` files record."""
+    for meta_file in sorted(storage_dir.rglob("meta.json")):
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise DatasetDamagedError(
+                f"the dataset at {storage_dir.parent} cannot be opened: its storage's index file {meta_file} is empty "
+                f"or cut short ({type(err).__name__}); the transitions' data files (*.memmap) are untouched"
+            ) from None
+        for key, entry in meta.items():
+            if not (isinstance(entry, dict) and "shape" in entry and "dtype" in entry):
+                continue
+            file = meta_file.parent / f"{key}.memmap"
+            dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."), None)
+            if not isinstance(dtype, torch.dtype):
+                raise DatasetDamagedError(f"{meta_file} records an unknown dtype {entry['dtype']!r} for {key}")
+            expected = math.prod(entry["shape"]) * dtype.itemsize
+            if not file.exists():
+                raise DatasetDamagedError(f"{file} is missing (expected {expected} bytes)")
+            found = file.stat().st_size
+            if found != expected:
+                raise DatasetDamagedError(
+                    f"{file} has {found} bytes, expected {expected} ({entry['shape']} x {dtype}); the file was cut "
+                    "short or grown outside foldrl, and is left as it is"
+                )
 
 
 def _atomic_write_json(path: Path, payload: Any) -> None:
@@ -133,10 +192,15 @@ def describe_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 class FoldDataset:
     """A fold dataset directory: create it, reopen it to resume, append transitions, sample."""
 
-    def __init__(self, path: Path, metadata: dict, storage: LazyMemmapStorage) -> None:
+    def __init__(self, path: Path, metadata: dict, storage, *, writable: bool = True) -> None:
         self.path = path
         self.metadata = metadata
         self.storage = storage
+        self.writable = writable
+        self.skipped = torch.zeros(0, dtype=torch.int64)  # damaged transitions left out (damaged="skip")
+        if not writable:
+            self.replay_buffer = None
+            return
         # the replay buffer installs its checkpointer on the storage: it must be the atomic one
         self.replay_buffer = TensorDictReplayBuffer(storage=storage, checkpointer=_AtomicCheckpointer())
         if len(storage):
@@ -152,8 +216,10 @@ class FoldDataset:
         settings = json.loads(json.dumps(settings))  # normalise tuples etc. as stored on disk
         if "size" not in settings or not isinstance(settings["size"], int) or settings["size"] < 1:
             raise ValueError(f"dataset settings need an int 'size' >= 1, got {settings.get('size')!r}")
+        if path.exists() and not path.is_dir():
+            raise NotADirectoryError(f"{path} is a file, not a dataset folder; choose another output folder")
         if (path / "metadata.json").exists():
-            dataset = cls.open(path)
+            dataset = cls.open(path, writable=True)
             diff = describe_differences(dataset.metadata["settings"], settings)
             if diff:
                 raise DatasetSettingsError(
@@ -177,26 +243,58 @@ class FoldDataset:
         return cls(path, metadata, storage)
 
     @classmethod
-    def open(cls, path: str | Path) -> "FoldDataset":
+    def open(cls, path: str | Path, *, writable: bool = False, damaged: str = "stop") -> "FoldDataset":
+        """Open the dataset at ``path``: read-only unless ``writable`` (collection appending).
+        ``damaged``: ``"stop"`` refuses a dataset with transitions that fail their checksum;
+        ``"skip"`` opens it and leaves them out of :meth:`usable` (read-only only)."""
         path = Path(path)
+        if damaged not in DAMAGED_CHOICES:
+            raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {damaged!r}")
         meta_file = path / "metadata.json"
         if not meta_file.exists():
             raise FileNotFoundError(f"no fold dataset at {path} (missing {meta_file.name})")
-        metadata = json.loads(meta_file.read_text())
+        try:
+            metadata = json.loads(meta_file.read_text())
+            size = int(metadata["settings"]["size"])
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
+            raise DatasetDamagedError(f"{meta_file} cannot be read as a fold dataset's metadata "
+                                      f"({type(err).__name__}: {err})") from None
         if metadata.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{path} has dataset format {metadata.get('format_version')!r}, this code reads {FORMAT_VERSION}")
-        storage = cls._make_storage(path, metadata["settings"]["size"])
-        if (path / "storage" / "storage_metadata.json").exists():
+            raise ValueError(f"{path} has dataset format {metadata.get('format_version')!r}, this code reads "
+                             f"{FORMAT_VERSION} (format 2 added a checksum per transition); collect it again")
+        storage_dir = path / "storage"
+        length = 0
+        if (storage_dir / "storage_metadata.json").exists():
             try:
-                storage.loads(path / "storage")
-            except json.JSONDecodeError as err:
-                broken = [str(m) for m in sorted((path / "storage").rglob("*.json")) if not m.read_text().strip()]
-                raise ValueError(
-                    f"the dataset at {path} cannot be opened: its storage's index files {broken or '(unknown)'} are "
-                    "empty or cut short (a collection killed while an older foldrl rewrote them); the transitions' "
-                    "data files (*.memmap) are untouched"
-                ) from err
-        return cls(path, metadata, storage)
+                length = int(json.loads((storage_dir / "storage_metadata.json").read_text())["len"])
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
+                raise DatasetDamagedError(
+                    f"the dataset at {path} cannot be opened: {storage_dir / 'storage_metadata.json'} is empty or cut "
+                    f"short ({type(err).__name__}); the transitions' data files (*.memmap) are untouched"
+                ) from None
+            if not 0 <= length <= size:
+                raise DatasetDamagedError(f"{storage_dir / 'storage_metadata.json'} records {length} transitions, "
+                                          f"outside the dataset's size {size}")
+        if length:
+            _check_file_sizes(storage_dir)
+        if writable:
+            storage = cls._make_storage(path, size)
+            if length:
+                storage.loads(storage_dir)
+        elif length:
+            storage = TensorStorage(TensorDict.load_memmap(storage_dir, mode="r")[:length])
+        else:
+            storage = LazyTensorStorage(1)
+        dataset = cls(path, metadata, storage, writable=writable)
+        bad = dataset.damaged_transitions()
+        if bad and (writable or damaged == "stop"):
+            shown = ", ".join(map(str, bad[:20])) + (f" and {len(bad) - 20} more" if len(bad) > 20 else "")
+            raise DatasetDamagedError(
+                f"{len(bad)} of {length} transitions of {path} fail their checksum: {shown}"
+                + ("" if writable else "; to train on the others, set the training setting damaged=skip")
+            )
+        dataset.skipped = torch.tensor(bad, dtype=torch.int64)
+        return dataset
 
     @staticmethod
     def _make_storage(path: Path, size: int) -> LazyMemmapStorage:
@@ -229,6 +327,7 @@ class FoldDataset:
 
     # ------------------------------------------------------------------ writing
     def begin_session(self, **info) -> None:
+        self._require_writable()
         self.metadata["sessions"].append(
             {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "transitions_before": len(self), "versions": software_versions(), **info}
         )
@@ -236,12 +335,14 @@ class FoldDataset:
 
     def append(self, transitions: TensorDictBase) -> None:
         """Append a batch of transitions (``[N]``) and commit them to disk."""
+        self._require_writable()
         if transitions.batch_dims != 1:
             raise ValueError(f"append expects a batch [N] of transitions, got batch size {transitions.batch_size}")
         room = self.size - len(self)
         if room <= 0:
             raise ValueError(f"the dataset at {self.path} is full ({self.size} transitions)")
         record = transitions[:room].select(*RECORD_KEYS, strict=True).cpu()
+        record["checksum"] = transition_checksums(record)
         self.replay_buffer.extend(record)
         self.storage.dumps(self.path / "storage")  # commits the new length atomically
         counters = self.metadata["counters"]
@@ -252,6 +353,7 @@ class FoldDataset:
             self._write_metadata()
 
     def end_session(self, **info) -> None:
+        self._require_writable()
         self.metadata["counters"] = self.status_counts()  # exact, recomputed from the data
         if self.metadata["sessions"]:
             self.metadata["sessions"][-1].update(
@@ -259,11 +361,23 @@ class FoldDataset:
             )
         self._write_metadata()
 
+    def _require_writable(self) -> None:
+        if not self.writable:
+            raise ValueError(f"the dataset at {self.path} is open read-only")
+
     def _write_metadata(self) -> None:
         self.metadata["transitions"] = len(self)
         _atomic_write_json(self.path / "metadata.json", self.metadata)
 
     # ------------------------------------------------------------------ reading
+    def damaged_transitions(self) -> list[int]:
+        """Indices of the committed transitions whose data no longer match their checksum."""
+        if not len(self):
+            return []
+        records = self.storage[: len(self)]
+        differ = transition_checksums(records).reshape(-1) != records["checksum"].reshape(-1)
+        return torch.nonzero(differ).reshape(-1).tolist()
+
     def usable(self) -> torch.Tensor:
         """Indices of the transitions to learn from: all but those whose fold the backend flagged as a
         simulator or robot failure (their next observation is the recovery state, not the fold's)."""
@@ -271,6 +385,7 @@ class FoldDataset:
         bad = torch.zeros_like(statuses, dtype=torch.bool)
         for status in UNUSABLE_STATUSES:
             bad |= statuses == int(status)
+        bad[self.skipped] = True
         return torch.nonzero(~bad).reshape(-1)
 
     def sampler_buffer(self, batch_size: int, transform=None) -> TensorDictReplayBuffer:
@@ -280,7 +395,7 @@ class FoldDataset:
         if len(keep) == 0:
             raise ValueError(f"{self.path} has no usable transitions (fold statuses: {self.status_counts()})")
         if len(keep) == len(self):
-            rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size, checkpointer=_AtomicCheckpointer())
+            rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size)
         else:
             subset = LazyTensorStorage(len(keep))
             subset.set(torch.arange(len(keep)), self.storage[keep])

@@ -26,7 +26,6 @@ otherwise; offline runs can be uploaded later with ``wandb sync``.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,11 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from foldrl.collection import collect
-from foldrl.config import apply_overrides, config_to_dict, flat_config
+from foldrl.config import apply_overrides, check_output_folder, config_to_dict, flat_config
 from foldrl.evaluation import pad_iou_curves
 from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, greedy_policy, write_report
 from foldrl.settings import CollectConfig, GridConfig
 from foldrl.training import TrainConfig, load_q, train
+from foldrl.wandb_run import start_run
 
 __all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS", "EXPERIMENT_PRESET_HELP"]
 
@@ -83,15 +83,13 @@ def default_out(cfg: ExperimentConfig) -> str:
 
 
 def run_experiment(cfg: ExperimentConfig) -> dict:
-    import wandb
-
     if cfg.method not in METHODS:
         raise ValueError(f"unknown method {cfg.method!r}; choose from {METHODS}")
     start = time.time()
     out = Path(cfg.out or default_out(cfg))
+    check_output_folder(out)
     out.mkdir(parents=True, exist_ok=True)
-    run = wandb.init(project=cfg.train.wandb_project, config=flat_config(cfg), mode=os.environ.get("WANDB_MODE", "offline"),
-                     dir=str(out), reinit="finish_previous")
+    run = start_run(project=cfg.train.wandb_project, config=flat_config(cfg), dir=str(out))
     try:
         cfg = _sweep_overrides(run, cfg)
         if not cfg.out and Path(default_out(cfg)) != out:  # the sweep changed the settings the folder is named by
@@ -117,7 +115,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             # the random policy folds in the training bins; the grid oracle in the evaluated grid's
             grid = test_grid if cfg.method == "grid_oracle" else train_grid
             policies = baseline_policies(env, grid, cfg.collect.centre_bias, cfg.eval.seed, (cfg.method,))
-        methods = evaluate_methods(env, policies, cfg.eval)
+        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=out / "trials")
         env.close()
         header = (f"`{cfg.method}` on `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; train grid "
                   f"{train_grid.rotations}x{len(train_grid.scales)}, test grid {test_grid.rotations}x{len(test_grid.scales)}; "

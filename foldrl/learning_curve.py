@@ -33,7 +33,8 @@ import torch
 from envs import ResetMode, reset_request
 from envs.goals import PAPER_GOALS, get_goal
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
-from foldrl.config import config_to_dict
+from foldrl.checkpoints import load_checkpoint
+from foldrl.config import check_output_folder, config_to_dict
 from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
 from foldrl.policies import GreedyFoldPolicy
@@ -184,12 +185,13 @@ def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str
 
 def _dataset_of(snapshot: Path) -> str:
     """The dataset a snapshot was trained on, as its checkpoint records it."""
-    return torch.load(snapshot, map_location="cpu", weights_only=False)["meta"]["dataset"]
+    return load_checkpoint(snapshot)["meta"]["dataset"]
 
 
 def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
     if not cfg.runs:
         raise ValueError("--runs=DIR[,DIR...] is required: training folders with snapshots/")
+    check_output_folder(cfg.out, "--out")
     runs = [Path(r) for r in cfg.runs]
     for run in runs:
         if not snapshot_steps(run):
@@ -227,7 +229,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
         eval_cfg = EvalConfig(**{**config_to_dict(cfg.eval), "goals": tuple(goals)})
 
         def evaluate(name, make):
-            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images)[name]
+            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images, journal_dir=out / "trials")[name]
 
         grid = None
         for run, step, path in snapshots:

@@ -19,14 +19,12 @@ functional calls. :class:`~foldrl.qfunction.PixelQ` runs it over the bins of an 
 
 from __future__ import annotations
 
-import re
-
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["FoldFCN", "FCNLayers", "upgrade_state_dict"]
+__all__ = ["FoldFCN", "FCNLayers"]
 
 
 class FCNLayers(nn.Module):
@@ -77,12 +75,3 @@ class FoldFCN(TensorDictModule):
     @property
     def out_channels(self) -> int:
         return self.module.out_channels
-
-
-_V1_KEY = re.compile(r"(^|\.)net\.(encoder|decoder|head)\.")
-
-
-def upgrade_state_dict(state: dict) -> dict:
-    """Checkpoints written before the FCN became a ``TensorDictModule`` name its layers
-    ``net.encoder...``; now they are ``net.module.encoder...``. Other keys are kept."""
-    return {_V1_KEY.sub(r"\1net.module.\2.", k): v for k, v in state.items()}

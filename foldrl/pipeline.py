@@ -26,13 +26,22 @@ from envs.goals import GOALS
 from envs.pictures import upscale
 from foldrl.action_grid import TEST_GRID
 from foldrl.collection import collect
-from foldrl.config import config_to_dict
-from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, evaluate_policy, goal_images, results_table
+from foldrl.config import check_output_folder, config_to_dict
+from foldrl.evaluation import (
+    GoalEvaluation,
+    OracleProgramPolicy,
+    TrialJournal,
+    evaluate_policy,
+    goal_images,
+    images_fingerprint,
+    policy_fingerprint,
+    results_table,
+)
 from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.qfunction import PixelQ
 from foldrl.reporting import plot_iou_curves, save_heatmap_figure, save_rollout_gif
 from foldrl.settings import CollectConfig
-from foldrl.training import TrainConfig, load_q, train
+from foldrl.training import TrainConfig, check_train_config, load_q, train
 
 __all__ = [
     "BASELINES", "EvalConfig", "check_eval", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "greedy_policy", "eval_env", "evaluate_methods",
@@ -128,15 +137,26 @@ def baseline_policies(env, grid, centre_bias: float, seed: int, names=BASELINES)
     return {name: makers[name] for name in BASELINES if name in names}
 
 
-def evaluate_methods(env, policies: dict, cfg: EvalConfig, goals_pixels: dict | None = None) -> dict[str, dict[str, GoalEvaluation]]:
-    """Every policy under the protocol on the same goal images (``goals_pixels``, made here when not given)."""
+def evaluate_methods(env, policies: dict, cfg: EvalConfig, goals_pixels: dict | None = None,
+                     journal_dir: str | Path | None = None) -> dict[str, dict[str, GoalEvaluation]]:
+    """Every policy under the protocol on the same goal images (``goals_pixels``, made here when not
+    given). With ``journal_dir``, each method's finished trials are kept there as they end
+    (``<method>.jsonl``) and a rerun continues after the last one, for the same policy (its
+    parameters and random state), goal images and settings."""
     goals = list(cfg.goals) or list(GOALS)
     pictures = goals_pixels if goals_pixels is not None else goal_images(env, goals)
-    return {
-        name: evaluate_policy(env, make, goals=goals, trials=cfg.trials, max_folds=cfg.max_folds, seed=cfg.seed,
-                              progress=cfg.progress, label=name, goals_pixels=pictures)
-        for name, make in policies.items()
-    }
+    results = {}
+    for name, make in policies.items():
+        journal = None
+        if journal_dir is not None:
+            settings = {"method": name, "policy": policy_fingerprint(make(goals[0])), "goals": goals,
+                        "goal_images": images_fingerprint({g: pictures[g] for g in goals}), "trials": cfg.trials,
+                        "max_folds": cfg.max_folds, "seed": cfg.seed}
+            journal = TrialJournal(Path(journal_dir) / f"{name.replace(' ', '_')}.jsonl", settings)
+        results[name] = evaluate_policy(env, make, goals=goals, trials=cfg.trials, max_folds=cfg.max_folds,
+                                        seed=cfg.seed, progress=cfg.progress, label=name, goals_pixels=pictures,
+                                        journal=journal)
+    return results
 
 
 def write_report(methods: dict[str, dict[str, GoalEvaluation]], out: Path, header: str = "") -> str:
@@ -158,6 +178,8 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
     method = cfg.train.method
     out = Path(cfg.out or f"runs/dqn_{method}_{cfg.collect.env.backend}_{cfg.collect.env.resolution}px")
     check_eval(cfg.eval)
+    check_output_folder(out)
+    check_train_config(TrainConfig(**{**config_to_dict(cfg.train), "out": str(out / "train")}))
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
 
@@ -179,7 +201,7 @@ def run_pipeline(cfg: PipelineConfig) -> dict:
         policies[other] = greedy_policy(q_other)
     if cfg.eval.baselines:
         policies |= baseline_policies(env, cfg.collect.grid.make(), cfg.collect.centre_bias, cfg.eval.seed, cfg.eval.baselines)
-    methods = evaluate_methods(env, policies, cfg.eval)
+    methods = evaluate_methods(env, policies, cfg.eval, journal_dir=out / "trials")
     header = (
         f"Backend `{cfg.collect.env.backend}` at {cfg.collect.env.resolution} px; dataset {data.transitions} random folds "
         f"({data.path}{'; found complete, nothing collected' if data.collected_now == 0 else ''}); {method} trained {trained.steps} steps (mean loss {trained.final_loss:.4f}"

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from envs import FoldEnv, make_env
+from envs import BACKENDS, FoldEnv, make_env
+from envs.camera import CameraModel
 from foldrl.action_grid import ActionGrid
 
 __all__ = ["EnvConfig", "GridConfig", "CollectConfig", "COLLECT_PRESETS", "COLLECT_PRESET_HELP"]
@@ -22,6 +23,18 @@ class EnvConfig:
     flat_jitter_m: float = 0.004  # random offset of a jittered flat start, up to this, in metres
     # backend "hardware" only: the fold server's address (the token comes from FOLDRL_SERVER_TOKEN)
     server: str = "tcp://127.0.0.1:5555"
+
+    def check(self) -> None:
+        """Refuse settings that no backend can use, before any work starts (building an env costs
+        seconds to minutes; a dataset folder would otherwise be created first)."""
+        if self.backend not in BACKENDS:
+            raise ValueError(f"--env.backend: unknown backend {self.backend!r}; choose from {sorted(BACKENDS)}")
+        CameraModel(self.resolution, self.workspace_size)  # raises on a bad resolution or workspace
+        if not (0 < self.towel_size < self.workspace_size):
+            raise ValueError(f"towel_size must be positive and smaller than workspace_size={self.workspace_size} m, "
+                             f"got {self.towel_size!r}")
+        if not (self.flat_jitter_deg >= 0 and self.flat_jitter_m >= 0):
+            raise ValueError(f"flat jitter must be >= 0, got {self.flat_jitter_deg!r} deg and {self.flat_jitter_m!r} m")
 
     def make(self, **kwargs) -> FoldEnv:
         if self.backend == "hardware":

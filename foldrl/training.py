@@ -18,7 +18,7 @@ Metrics go to wandb (offline unless ``WANDB_MODE`` says otherwise; disabled in t
 from __future__ import annotations
 
 import json
-import os
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -29,16 +29,19 @@ from torchrl.objectives import HardUpdate
 from tqdm.auto import tqdm
 
 from foldrl.action_grid import ActionGrid
+from foldrl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from foldrl.compute import COMPUTE_CHOICES, ComputePath, choose_compute
-from foldrl.config import config_to_dict
-from foldrl.dataset import FoldDataset
-from foldrl.models import FoldFCN, upgrade_state_dict
+from foldrl.config import check_output_folder, config_to_dict
+from foldrl.dataset import DAMAGED_CHOICES, FoldDataset
+from foldrl.interrupts import StepBoundary
+from foldrl.models import FoldFCN
 from foldrl.objectives import FoldDQNLoss
 from foldrl.qfunction import PixelQ
 from foldrl.relabel import HindsightGoals, RandomRigidShift
 from foldrl.reporting import plot_loss_curve
+from foldrl.wandb_run import start_run
 
-__all__ = ["TrainConfig", "TrainResult", "train", "build_q", "load_q"]
+__all__ = ["TrainConfig", "TrainResult", "check_train_config", "train", "build_q", "load_q"]
 
 METHODS = ("scaled", "noscale")
 PAPER_EARLY_STOP_LOSS = 0.05  # the paper's rule; the step where it would have fired is recorded whatever early_stop_loss says
@@ -47,6 +50,7 @@ PAPER_EARLY_STOP_LOSS = 0.05  # the paper's rule; the step where it would have f
 @dataclass
 class TrainConfig:
     dataset: str = ""  # the collected dataset's directory (required)
+    damaged: str = "stop"  # transitions failing their checksum: stop (refuse the dataset) or skip them
     out: str = "runs/train"  # where the checkpoint, losses.csv and snapshots go; a rerun resumes from it
     method: str = "scaled"  # scaled (the paper's method) or noscale (the ablation)
     steps: int = 20000  # gradient steps (the paper: ~20k, until the early stop)
@@ -90,24 +94,28 @@ def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -
 def load_q(checkpoint: str | Path, compute: str = "auto") -> PixelQ:
     """The trained online Q of a checkpoint (its grid and resolution are stored with it), run on the
     compute path ``compute`` (:func:`~foldrl.compute.choose_compute`)."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = load_checkpoint(checkpoint)
     meta = state["meta"]
     fast = choose_compute(compute).fast
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
-    q.load_state_dict(upgrade_state_dict(state["q"]))
+    _load_parameters(q, state["q"], checkpoint)
     return q
 
 
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+def _load_parameters(module: torch.nn.Module, params: dict, path) -> None:
+    try:
+        module.load_state_dict(params)
+    except RuntimeError as err:
+        first = (str(err).strip().splitlines() or ["-"])[0]
+        raise CheckpointError(f"{path}: its parameters do not fit this version's network ({first}); "
+                              "train it again with this version") from None
 
 
-def train(cfg: TrainConfig, run=None) -> TrainResult:
-    """Train (or resume) offline. ``run``: a wandb run to log into (an experiment's); by default its own."""
-    if not cfg.dataset:
-        raise ValueError("TrainConfig.dataset is required: the directory of a collected fold dataset")
+def check_train_config(cfg: TrainConfig) -> None:
+    """Refuse training settings that are wrong whatever the dataset, before any work starts (the
+    pipeline calls it before collecting)."""
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown method {cfg.method!r}; choose from {METHODS}")
     if cfg.batch_size < 1 or cfg.steps < 1 or cfg.target_update < 1 or cfg.checkpoint_every < 1:
         raise ValueError(
             f"steps, batch_size, target_update and checkpoint_every must be >= 1, got {cfg.steps}, {cfg.batch_size}, "
@@ -115,11 +123,24 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         )
     if not cfg.cql_weight >= 0 or not cfg.cql_temperature > 0:
         raise ValueError(f"cql_weight must be >= 0 and cql_temperature > 0, got {cfg.cql_weight!r} and {cfg.cql_temperature!r}")
+    if cfg.damaged not in DAMAGED_CHOICES:
+        raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {cfg.damaged!r}")
     if cfg.compute not in COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {cfg.compute!r}")
+    check_output_folder(cfg.out)
+
+
+def train(cfg: TrainConfig, run=None) -> TrainResult:
+    """Train (or resume) offline. ``run``: a wandb run to log into (an experiment's); by default its own."""
+    if not cfg.dataset:
+        raise ValueError("TrainConfig.dataset is required: the directory of a collected fold dataset")
+    check_train_config(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    dataset = FoldDataset.open(cfg.dataset)
+    dataset = FoldDataset.open(cfg.dataset, damaged=cfg.damaged)
+    if len(dataset.skipped):
+        print(f"warning: leaving out {len(dataset.skipped)} damaged transitions of {cfg.dataset}: "
+              f"{dataset.skipped.tolist()[:20]}", file=sys.stderr)
     if len(dataset) < 2:
         raise ValueError(f"the dataset at {cfg.dataset} holds {len(dataset)} transitions; training needs at least 2")
     settings = dataset.metadata["settings"]
@@ -133,7 +154,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
 
-    resumed = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
+    resumed = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
     if resumed is not None and cfg.compute == "auto" and resumed["meta"].get("compute") in ("fp32", "bf16"):
         compute = ComputePath(resumed["meta"]["compute"], "kept from the checkpoint being resumed")
     else:
@@ -157,7 +178,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         state = resumed
         if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
             raise ValueError(f"{ckpt_path} belongs to another method or dataset; use another --out")
-        loss_module.load_state_dict(upgrade_state_dict(state["loss_module"]))
+        _load_parameters(loss_module, state["loss_module"], ckpt_path)
         optimiser.load_state_dict(state["optimiser"])
         updater.counter = state["updater_counter"]
         torch.set_rng_state(state["rng"]["torch"])
@@ -168,7 +189,7 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         paper_stop_step = state.get("paper_stop_step")
 
     def save() -> None:
-        _atomic_save(
+        save_checkpoint(
             {
                 "meta": meta,
                 "q": loss_module.export_q().state_dict(),
@@ -186,16 +207,11 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
 
     def snapshot() -> None:
         (out / "snapshots").mkdir(exist_ok=True)
-        _atomic_save({"meta": meta, "q": loss_module.export_q().state_dict(), "step": step}, out / "snapshots" / f"step_{step}.pt")
-
-    import wandb
+        save_checkpoint({"meta": meta, "q": loss_module.export_q().state_dict(), "step": step}, out / "snapshots" / f"step_{step}.pt")
 
     own_run = run is None
     if own_run:
-        run = wandb.init(
-            project=cfg.wandb_project, dir=str(out), config={**config_to_dict(cfg), "dataset_settings": settings},
-            mode=os.environ.get("WANDB_MODE", "offline"), reinit="finish_previous",
-        )
+        run = start_run(project=cfg.wandb_project, dir=str(out), config={**config_to_dict(cfg), "dataset_settings": settings})
     csv_path = out / "losses.csv"
     header = "step,loss,q_taken,target,used\n"
     if step == 0 or not csv_path.exists():
@@ -203,40 +219,46 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
     else:  # drop rows logged after the checkpoint we resume from: they are recomputed, identically
         rows = csv_path.read_text().splitlines(keepends=True)[1:]
         csv_path.write_text(header + "".join(r for r in rows if r.strip() and int(r.split(",", 1)[0]) <= step))
-    losses_csv = csv_path.open("a")
+    losses_csv = csv_path.open("a", buffering=1)  # line-buffered: each step is on disk as it ends
     start, done_before = time.time(), step
     bar = tqdm(total=cfg.steps, initial=step, desc=f"training {cfg.method}", unit="step", disable=not cfg.progress)
+    whole = True  # False while a step is half done: a save then would not match any step
     try:
-        while step < cfg.steps and not stopped_early:
-            batch = buffer.sample()
-            metrics = loss_module(batch)
-            optimiser.zero_grad()
-            metrics["loss"].backward()
-            optimiser.step()
-            updater.step()
-            step += 1
-            metrics = metrics.detach()
-            value = float(metrics["td_loss"])  # the paper's early-stop rule reads the TD loss
-            recent.append(value)
-            losses_csv.write(f"{step},{value:.6g},{float(metrics['q_taken']):.6g},{float(metrics['target']):.6g},{float(metrics['used']):.3g}\n")
-            if step % 10 == 0:
-                run.log({k: float(v) for k, v in metrics.items()} | {"mean_loss": sum(recent) / len(recent)}, step=step)
-                bar.set_postfix(loss=f"{sum(recent) / len(recent):.4f}")
-            bar.update()
-            full = len(recent) == cfg.early_stop_window
-            if full and paper_stop_step is None and sum(recent) / len(recent) < PAPER_EARLY_STOP_LOSS:
-                paper_stop_step = step
-            if full and sum(recent) / len(recent) < cfg.early_stop_loss:
-                stopped_early = True
-            if step in cfg.snapshots:
-                snapshot()
-            if step % cfg.checkpoint_every == 0:
-                losses_csv.flush()
-                save()
+        with StepBoundary() as boundary:
+            while step < cfg.steps and not stopped_early:
+                whole = False
+                batch = buffer.sample()
+                metrics = loss_module(batch)
+                optimiser.zero_grad()
+                metrics["loss"].backward()
+                optimiser.step()
+                updater.step()
+                step += 1
+                metrics = metrics.detach()
+                value = float(metrics["td_loss"])  # the paper's early-stop rule reads the TD loss
+                recent.append(value)
+                losses_csv.write(f"{step},{value:.6g},{float(metrics['q_taken']):.6g},{float(metrics['target']):.6g},{float(metrics['used']):.3g}\n")
+                if step % 10 == 0:
+                    run.log({k: float(v) for k, v in metrics.items()} | {"mean_loss": sum(recent) / len(recent)}, step=step)
+                    bar.set_postfix(loss=f"{sum(recent) / len(recent):.4f}")
+                bar.update()
+                full = len(recent) == cfg.early_stop_window
+                if full and paper_stop_step is None and sum(recent) / len(recent) < PAPER_EARLY_STOP_LOSS:
+                    paper_stop_step = step
+                if full and sum(recent) / len(recent) < cfg.early_stop_loss:
+                    stopped_early = True
+                if step in cfg.snapshots:
+                    snapshot()
+                whole = True
+                if step % cfg.checkpoint_every == 0:
+                    losses_csv.flush()
+                    save()
+                boundary.check()  # Ctrl-C / SIGTERM: stop here, after a whole step, saved below
     finally:
         bar.close()
         losses_csv.close()
-        save()
+        if whole:
+            save()
         if own_run:
             run.finish()
     plot_loss_curve(csv_path, out / "loss_curve.png")

@@ -21,7 +21,7 @@ from pathlib import Path
 from envs.goals import PAPER_GOALS
 from foldrl.action_grid import TEST_GRID
 from foldrl.cli import run_recipe
-from foldrl.config import ConfigError, parse_config
+from foldrl.config import ConfigError, check_output_folder, parse_config
 from foldrl.pipeline import (
     EvalConfig,
     baseline_policies,
@@ -59,6 +59,7 @@ def main(argv=None) -> int:
         if tuple(cfg.eval.goals) == ("paper",):
             cfg.eval.goals = PAPER_GOALS
         check_eval(cfg.eval)
+        check_output_folder(cfg.out)
         check_eval(EvalConfig(goals=cfg.test_goals))
         grid = cfg.grid.make()
         q = load_q(cfg.checkpoint).with_grid(grid)
@@ -81,9 +82,10 @@ def main(argv=None) -> int:
             test_policies = {nets[0][0]: policies[nets[0][0]], _name(fine, TEST_GRID): greedy_policy(fine)}
         if cfg.eval.baselines:
             policies |= baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, cfg.eval.baselines)
-        methods = evaluate_methods(env, policies, cfg.eval)
+        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=Path(cfg.out) / "trials")
         if test_policies:
-            extra = evaluate_methods(env, test_policies, EvalConfig(**{**vars(cfg.eval), "goals": cfg.test_goals}))
+            extra = evaluate_methods(env, test_policies, EvalConfig(**{**vars(cfg.eval), "goals": cfg.test_goals}),
+                                     journal_dir=Path(cfg.out) / "trials" / "test_goals")
             for name, res in extra.items():
                 methods[name] = {**methods.get(name, {}), **res}
         header = (f"`{cfg.checkpoint}`" + (f" and `{cfg.ablation_checkpoint}`" if cfg.ablation_checkpoint else "")
@@ -91,7 +93,7 @@ def main(argv=None) -> int:
                   f"{cfg.eval.max_folds} folds, evaluation seed {cfg.eval.seed}.")
         print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
 
-    return run_recipe(body, kept="nothing is lost (an evaluation keeps no state)")
+    return run_recipe(body, kept="every finished trial is kept under <out>/trials")
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ def main(argv=None) -> int:
         run_learning_curve(cfg)
         print((Path(cfg.out) / "curve.md").read_text())
 
-    return run_recipe(body, kept="every finished snapshot's evaluation is saved")
+    return run_recipe(body, kept="every finished snapshot's evaluation and every finished trial are saved")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from foldrl.cli import run_recipe
-from foldrl.config import ConfigError, parse_config
+from foldrl.config import ConfigError, check_output_folder, parse_config
 from foldrl.pipeline import (
     BASELINES,
     EvalConfig,
@@ -39,14 +39,15 @@ def main(argv=None) -> int:
         if not cfg.eval.baselines:
             raise ConfigError(f"--eval.baselines is empty: choose one or more of {','.join(BASELINES)}")
         check_eval(cfg.eval)
+        check_output_folder(cfg.out)
         env = eval_env(cfg.env, cfg.eval)
         policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, cfg.eval.baselines)
-        methods = evaluate_methods(env, policies, cfg.eval)
+        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=Path(cfg.out) / "trials")
         header = (f"Baselines ({', '.join(cfg.eval.baselines)}) on `{cfg.env.backend}` at {cfg.env.resolution} px, grid "
                   f"{cfg.grid.rotations}x{len(cfg.grid.scales)}, {cfg.eval.trials} trials per goal, up to {cfg.eval.max_folds} folds.")
         print(header + "\n\n" + write_report(methods, Path(cfg.out), header))
 
-    return run_recipe(body, kept="nothing is lost (an evaluation keeps no state)")
+    return run_recipe(body, kept="every finished trial is kept under <out>/trials")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import torch
 
 from foldrl.collection import collect
 from foldrl.config import parse_config
-from foldrl.dataset import DatasetSettingsError, FoldDataset
+from foldrl.dataset import DatasetSettingsError, FoldDataset, transition_checksums
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -188,10 +188,11 @@ def test_flagged_transitions_are_kept_but_never_sampled(tmp_path):
     from envs import FoldStatus
 
     collect(_cfg(tmp_path / "ds", "--size=10"))
-    ds = FoldDataset.open(tmp_path / "ds")
-    row = ds.storage[3]
-    row["next", "fold_status"] = torch.tensor([int(FoldStatus.SIM_UNSTABLE)])
-    ds.storage.set(3, row)
+    ds = FoldDataset.open(tmp_path / "ds", writable=True)
+    row = ds.storage[3:4].clone()
+    row["next", "fold_status"] = torch.tensor([[int(FoldStatus.SIM_UNSTABLE)]])
+    row["checksum"] = transition_checksums(row)  # as collection would have recorded it
+    ds.storage.set(torch.tensor([3]), row)
     ds.end_session()
     ds = FoldDataset.open(tmp_path / "ds")
     assert len(ds) == 10 and ds.metadata["counters"]["SIM_UNSTABLE"] == 1

@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torchrl.objectives import HardUpdate
 
 from foldrl.action_grid import TRAIN_GRID
+from foldrl.checkpoints import CheckpointError
 from foldrl.collection import collect
 from foldrl.config import parse_config
 from foldrl.dataset import FoldDataset
@@ -239,8 +240,8 @@ def test_resume_across_a_target_update_inside_the_early_stop_window_is_exact(dat
     train(TrainConfig(out=str(tmp_path / "resumed"), **{**base, "steps": 5}))
     resumed = train(TrainConfig(out=str(tmp_path / "resumed"), **base))
     assert straight.stopped_early and resumed.stopped_early and straight.steps == resumed.steps == 8
-    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)
-    b = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
+    b = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=True)
     assert a["loss_module"].keys() == b["loss_module"].keys()
     for key in a["loss_module"]:
         assert torch.equal(a["loss_module"][key], b["loss_module"][key]), key
@@ -253,20 +254,20 @@ def test_resume_across_a_target_update_inside_the_early_stop_window_is_exact(dat
     assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
 
 
-def test_checkpoints_from_before_the_fcn_was_a_tensordict_module_still_load_and_resume(dataset, tmp_path):
+def test_a_checkpoint_of_another_network_layout_is_refused_by_name(dataset, tmp_path):
+    """Parameters named as an older foldrl named them do not load: a one-line error names the file
+    and says to retrain, for the policy and for a resumed training run alike."""
     base = dict(dataset=str(dataset.path), checkpoint_every=3, progress=False, early_stop_window=1000)
-    train(TrainConfig(out=str(tmp_path / "straight"), steps=6, **base))
     train(TrainConfig(out=str(tmp_path / "old"), steps=3, **base))
     path = tmp_path / "old" / "checkpoint.pt"
-    state = torch.load(path, weights_only=False)
+    state = torch.load(path, weights_only=True)
     old = lambda sd: {k.replace("net.module.", "net."): v for k, v in sd.items()}  # noqa: E731 -- the former key layout
     state["q"], state["loss_module"] = old(state["q"]), old(state["loss_module"])
-    assert any(k.startswith("net.encoder.") for k in state["q"])
     torch.save(state, path)
-    q = load_q(path)
-    torch.testing.assert_close(q.net.module.head.weight, state["q"]["net.head.weight"])
-    train(TrainConfig(out=str(tmp_path / "old"), steps=6, **base))
-    assert _losses(tmp_path / "old") == _losses(tmp_path / "straight")
+    with pytest.raises(CheckpointError, match=r"old/checkpoint.pt: its parameters do not fit this version's network"):
+        load_q(path)
+    with pytest.raises(CheckpointError, match="train it again"):
+        train(TrainConfig(out=str(tmp_path / "old"), steps=6, **base))
 
 
 def test_training_refuses_bad_settings(dataset, tmp_path):
