@@ -1,6 +1,6 @@
 """The named settings of the physical backend that the SAPIEN benchmarks compare, one table for both
 (``sapien_cloth_speed.py``: seconds per fold; ``sapien_goal_repeatability.py``: goal repeatability),
-so that a variant's name means the same settings in every table of ``docs/sapien_backend.md``.
+so that a variant's name means the same settings in every table of ``docs/log.md``.
 
 Each entry: name -> (what changes, ``ClothConfig`` overrides, env overrides). ``default`` is the
 defaults. The plain variants change ``fine`` (1.67 ms x 3 VBD iterations throughout, self-contact
@@ -35,8 +35,6 @@ _CHANGES: dict[str, tuple[str, dict, dict]] = {
                          {"self_contact_detection": "pre_init"}, {}),
     "fast": ("both faster schedules: self-contact detected once per substep, frames with nothing held at "
              "3.33 ms x 4", _FAST, {}),
-    "trunc_iter": ("DAT truncation once per VBD iteration, after the last colour's sweep (default: after every "
-                   "colour's)", {"self_contact_truncation": "per_iteration"}, {}),
     "gap3.75": ("self-contact detected 3.75 mm beyond the contact distance (default 1.25 mm)",
                 {"self_contact_gap": 0.00375}, {}),
     "sub3.3_it4_gap3.75": ("3.33 ms x 4 with self-contact detected 3.75 mm beyond the contact distance (a "

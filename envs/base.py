@@ -207,12 +207,6 @@ class FoldEnv(EnvBase, abc.ABC):
         dataset. ``{}`` where a backend has none to report."""
         return {}
 
-    def complete_physical_settings(self, recorded: dict[str, Any]) -> dict[str, Any]:
-        """``recorded`` (what :meth:`physical_settings` returned in an earlier session) with the settings
-        the backend gained since filled in with what it did before they existed, so that it compares
-        equal to today's :meth:`physical_settings` exactly when the physics is the same."""
-        return dict(recorded)
-
     def get_state(self) -> dict[str, Any]:
         return {"backend": self.backend_name, "resolution": self.camera.resolution, "fabric": self._fabric_state()}
 

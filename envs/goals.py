@@ -7,7 +7,7 @@ to well under a pixel) and places the program on it, as a person or a scripted r
 of the towel wherever the towel is: a program run in fixed workspace coordinates on a towel turned by
 2 deg turns the diagonal crease against the towel, about 7 mm at the corners (on the physical
 backend the triangle then missed its goal in 5 of 20 trials by a strip along the crease, and in none
-of 20 placed: ``docs/sapien_backend.md``). Running a program on any backend gives that backend's goal image and goal
+of 20 placed: ``docs/log.md``). Running a program on any backend gives that backend's goal image and goal
 state (``make_goal``: ``run_program`` from the flat start, every fold required to come out OK).
 Programs are written for the paper's 30 cm towel and scale with the env's ``towel_size``.
 
@@ -145,7 +145,7 @@ def _triangle_in_half(along: float, across: float) -> Fold:
     ``along`` metres in from the tip along the first crease and ``across`` metres into the triangle,
     where the two layers lie flat; the crease stays the same (the pick moves along the fold direction
     with the distance, then parallel to the crease). How often each pick repeats the goal on the
-    physical backend: ``docs/sapien_backend.md``."""
+    physical backend: ``docs/log.md``."""
     fold = _corner_crease(1, 1, _HALF_DIAGONAL).with_distance(2.0 * (_HALF_DIAGONAL - along))
     return Fold((fold.pick[0] - across * _D, fold.pick[1] + across * _D), fold.angle, fold.distance)
 

@@ -5,11 +5,10 @@ and return metres in the table frame: ``x, y`` on the table top centred on the w
 from the table top.
 
 Speed levers (defaults in :class:`ClothConfig`; measured in ``benchmarks/sapien_cloth_speed.py`` and
-``docs/sapien_backend.md``): an odd particle grid (folds along triangle edges); 1.67 ms substeps with
+``docs/log.md``): an odd particle grid (folds along triangle edges); 1.67 ms substeps with
 3 VBD iterations while the fingers hold the towel, so that it follows the fingers instead of
 stretching behind them; frames with nothing held on a coarser schedule of their own (``free_*``) and
-self-contact detected once per substep; optionally VBD's DAT truncation once per iteration instead of
-after each colour (faster, but the double triangle repeats less often); the VBD colouring without
+self-contact detected once per substep; the VBD colouring without
 bending constraints; Warp graph capture of one frame of each schedule (on the CPU too: half the cost
 of launching the kernels one by one); and settle detection on the 98th percentile of particle speed.
 
@@ -21,7 +20,6 @@ the held one).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
@@ -32,7 +30,6 @@ __all__ = ["ClothConfig", "ClothHealth", "NewtonTowel"]
 
 CM = 100.0  # simulator units per metre
 _DETECTION = {"pre_init": "PRE_INIT", "pre_post_init": "PRE_POST_INIT"}  # Newton's CollisionFrequencyType names
-_TRUNCATION = ("per_colour", "per_iteration")
 # the settings of a frame's step schedule; each has a ``free_`` twin for frames with nothing grasped
 _SCHEDULE = ("substeps_per_frame", "iterations", "self_contact_detection")
 MAX_GRASPED = 64
@@ -52,7 +49,7 @@ class ClothConfig:
     # own substeps and iterations: nothing pulls on the cloth then, so 3.33 ms x 4 (the held frames'
     # small substeps are there for the fingers' pull); with self-contact detected once per substep this
     # takes ~0.8x the time per fold of the held schedule throughout, and the layered goals repeat at
-    # least as often (docs/sapien_backend.md)
+    # least as often (docs/log.md)
     free_substeps_per_frame: int = 10
     free_iterations: int = 4
     self_contact_margin: float = 0.0025
@@ -64,11 +61,6 @@ class ClothConfig:
     # initialisation) or "pre_init" (once, before it); the first for held frames, the second for free ones
     self_contact_detection: str = "pre_init"
     free_self_contact_detection: str = "pre_init"
-    # when VBD's DAT truncation cuts the particles' moves back so that no layer passes through another:
-    # "per_colour" (Newton's own: after every colour's sweep) or "per_iteration" (once, after the last
-    # colour's sweep; the earlier colours' moves are applied uncut and cut with it). The second makes a
-    # fold faster but repeats the double triangle less often (docs/sapien_backend.md), so it is not the default
-    self_contact_truncation: str = "per_colour"
     stretch_ke: float = 1.0e4
     area_ka: float = 1.0e4
     stretch_kd: float = 1.5e-2
@@ -95,10 +87,6 @@ class ClothConfig:
         for name in ("self_contact_detection", "free_self_contact_detection"):
             if getattr(self, name) not in _DETECTION:
                 raise ValueError(f"{name} must be one of {sorted(_DETECTION)}, got {getattr(self, name)!r}")
-        if self.self_contact_truncation not in _TRUNCATION:
-            raise ValueError(
-                f"self_contact_truncation must be one of {list(_TRUNCATION)}, got {self.self_contact_truncation!r}"
-            )
         for name in ("substeps_per_frame", "free_substeps_per_frame"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 2 and value % 2 == 0):
@@ -121,22 +109,15 @@ class ClothConfig:
         return tuple(getattr(self, name if held else f"free_{name}") for name in _SCHEDULE)
 
     @classmethod
-    def from_saved(cls, saved: dict[str, Any]) -> "ClothConfig":
-        """The config a saved one (``asdict``, e.g. in a state or a dataset's metadata) was run with.
-        Settings added since are filled with what the towel did before they existed: free frames were
-        stepped like held ones, self-contact was detected before and after the initialisation, and its
-        DAT truncation ran after every colour."""
+    def from_dict(cls, saved: dict[str, Any]) -> "ClothConfig":
+        """The config ``asdict`` wrote (in a state or a dataset's metadata); keys this version does
+        not have, or lacks, are refused by name (such a file came from another foldrl version)."""
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(saved) - known)
-        if unknown:
-            raise ValueError(f"saved cloth settings have keys this ClothConfig does not know: {unknown}")
-        values = dict(saved)
-        values.setdefault("self_contact_detection", "pre_post_init")
-        values.setdefault("self_contact_truncation", "per_colour")
-        for name in _SCHEDULE:
-            if f"free_{name}" not in values and name in values:
-                values[f"free_{name}"] = values[name]
-        return cls(**values)
+        unknown, missing = sorted(set(saved) - known), sorted(known - set(saved))
+        if unknown or missing:
+            raise ValueError(f"saved cloth settings do not match this version's ClothConfig: "
+                             f"unknown keys {unknown}, missing keys {missing}")
+        return cls(**saved)
 
 
 @dataclass(frozen=True)
@@ -206,56 +187,6 @@ def _kernels():
     return _KERNELS
 
 
-@functools.cache
-def _solver_truncating_per_iteration():
-    """A subclass of Newton's ``SolverVBD`` that runs the DAT truncation once per VBD iteration instead
-    of after every colour (``ClothConfig.self_contact_truncation="per_iteration"``).
-
-    Newton 1.8 cuts every particle's move (since the last self-contact detection) back against the
-    division planes of its contacts after each colour's sweep; with 3 colours that is a quarter of the
-    cloth's time on stacked layers. Here the first colours' sweeps only move their particles (the
-    uncut displacement, applied like the truncation applies its cut one), and the pass after the last
-    colour cuts all of them, so every iteration still ends penetration-free against the planes of
-    the last detection. It overrides two private methods of the pinned Newton
-    (``_solve_particle_iteration``, ``_penetration_free_truncation``); the tests check that it
-    truncates once per iteration on that version."""
-    import newton
-    import warp as wp
-    from newton._src.solvers.vbd.particle_vbd_kernels import apply_truncation_ts
-
-    class SolverVBDTruncatePerIteration(newton.solvers.SolverVBD):
-        _sweeping = False  # inside one iteration's colour loop
-        truncations = 0  # full truncation passes run (counted while a graph is captured)
-
-        def __init__(self, model, **kwargs):
-            super().__init__(model, **kwargs)
-            self._uncut = wp.ones(model.particle_count, dtype=float, device=self.device)
-
-        def _solve_particle_iteration(self, state_in, state_out, contacts, dt):
-            self._sweeping, self._colours_done = True, 0
-            try:
-                super()._solve_particle_iteration(state_in, state_out, contacts, dt)
-            finally:
-                self._sweeping = False
-
-        def _penetration_free_truncation(self, state, contacts):
-            if self._sweeping:
-                self._colours_done += 1
-                if self._colours_done < len(self.model.particle_color_groups):
-                    wp.launch(
-                        apply_truncation_ts,
-                        dim=self.model.particle_count,
-                        inputs=[self.pos_prev_collision_detection, self.particle_displacements, self._uncut, wp.inf],
-                        outputs=[self.particle_displacements, state.particle_q],
-                        device=self.device,
-                    )
-                    return
-            self.truncations += 1
-            super()._penetration_free_truncation(state, contacts)
-
-    return SolverVBDTruncatePerIteration
-
-
 class NewtonTowel:
     """The towel simulation. Build once; ``reset_flat`` or ``set_positions`` start an episode."""
 
@@ -301,9 +232,7 @@ class NewtonTowel:
             model.soft_contact_mu = cfg.self_mu
             slot = newton.solvers.SolverBase.CollisionSlot
             freq = newton.solvers.SolverBase.CollisionFrequencyType
-            per_colour = cfg.self_contact_truncation == "per_colour"
-            solver_class = newton.solvers.SolverVBD if per_colour else _solver_truncating_per_iteration()
-            self.solver = solver_class(
+            self.solver = newton.solvers.SolverVBD(
                 model,
                 iterations=cfg.iterations,
                 particle_enable_self_contact=True,

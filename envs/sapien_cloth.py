@@ -112,15 +112,6 @@ class SapienClothFoldEnv(FoldEnv):
             "camera_height": self.scene.camera_height,
         }
 
-    def complete_physical_settings(self, recorded: dict[str, Any]) -> dict[str, Any]:
-        out = dict(recorded)
-        if isinstance(out.get("cloth"), dict):
-            try:
-                out["cloth"] = asdict(ClothConfig.from_saved(out["cloth"]))
-            except (TypeError, ValueError):  # not a config this towel knows: compared as recorded
-                pass
-        return out
-
     # ------------------------------------------------------------------ recording
     def start_recording(self) -> None:
         """Keep a picture of every simulated frame (wrist camera, and overview when built) until stopped."""
@@ -401,12 +392,12 @@ class SapienClothFoldEnv(FoldEnv):
         return {"towel": self.towel.get_state(), "qpos": self.scene.qpos.copy()}
 
     def _fabric_set_state(self, state: dict[str, Any]) -> None:
-        saved, ours = asdict(ClothConfig.from_saved(state["towel"]["config"])), asdict(self.towel.config)
+        saved, ours = asdict(ClothConfig.from_dict(state["towel"]["config"])), asdict(self.towel.config)
         if saved != ours:
             diff = ", ".join(f"{k} {saved[k]!r} (this env: {ours[k]!r})" for k in sorted(ours) if saved[k] != ours[k])
             raise ValueError(
                 f"state was saved with other cloth settings (ClothConfig) than this env's: {diff}; build the env "
-                "with cloth=ClothConfig.from_saved(state['fabric']['towel']['config']) to restore it"
+                "with cloth=ClothConfig.from_dict(state['fabric']['towel']['config']) to restore it"
             )
         self.towel.set_state(state["towel"])
         self.scene.set_qpos(np.asarray(state["qpos"], np.float64))

@@ -20,7 +20,7 @@ images alike:
    of view than the goal does not show the goal's fabric there. (Leaving that part out of the
    comparison had passed, at 0.000, 4 of 30 double-triangle trials replayed on the physical backend
    whose particles lay 1.5-2.5 cm RMS from the goal's after the best rigid motion; the trials passed
-   now lie 0.3-0.8 cm from it: ``docs/sapien_backend.md``.)
+   now lie 0.3-0.8 cm from it: ``docs/log.md``.)
 3. Disagreeing regions thinner than ``ignore_thinner_than_m`` are dropped (a morphological
    opening): they are the sub-centimetre slivers that any two executions of the same folds differ
    by, and the thin strip along the view's border that a small motion brings in. What remains, as a
@@ -33,7 +33,7 @@ images alike:
    it). The executions of one program differ by a few blobs at folded edges, whatever the goal's
    size: the trials that pass lie within 7.3 cm^2 (0.03 of the four-layer goals' ~240 cm^2), and
    the larger goals' programs repeat at 0.000 on that backend. 10 cm^2 lies between (a ratio of
-   1.37 to 7.3 and 1.34 to 13.4; ``docs/sapien_backend.md``).
+   1.37 to 7.3 and 1.34 to 13.4; ``docs/log.md``).
 
 ``iou`` is reported besides, unregistered, as the paper's progress measure (its Fig. 4).
 

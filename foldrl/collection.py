@@ -67,7 +67,7 @@ def _warn_if_physics_changed(dataset: FoldDataset, env, physics: dict) -> None:
     earlier = [s["physics"] for s in dataset.metadata["sessions"] if "physics" in s]
     if not earlier:
         return
-    last = _on_disk(env.complete_physical_settings(earlier[-1]))  # settings added since: as they were
+    last = earlier[-1]
     if last == physics:
         return
     diff = describe_differences(last, physics)

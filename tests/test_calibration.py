@@ -8,12 +8,11 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from helpers import ROOT
 
 from envs.camera import CameraModel
 from envs.hardware.calibration import Calibration, CalibrationError, charuco_board
 from envs.hardware.safety import SafetyLimits
-
-from conftest import ROOT
 
 SQUARES, SQUARE, MARKER = (7, 5), 0.04, 0.03
 ORIGIN, YAW = (0.53, 0.12), math.radians(-85.0)  # board corner 0 and its first row in the base frame

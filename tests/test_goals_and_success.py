@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import RES, rigid_pose
 from tensordict import TensorDict
 
 from envs import FoldStatus, ResetMode, SuccessMeasure, make_env, reset_request
@@ -23,8 +24,6 @@ from envs.goals import (
     save_goal_sheet,
 )
 from foldrl.success_calibration import calibrate_success
-
-from conftest import RES, rigid_pose
 
 
 def test_library_has_the_paper_goals_and_test_time_goals():

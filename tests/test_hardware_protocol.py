@@ -9,14 +9,13 @@ import sys
 import msgpack
 import pytest
 import zmq
+from helpers import RES, ROOT
 from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, fold_action, make_env, reset_request
 from envs.hardware import protocol as P
 from envs.hardware.calibration import Calibration
 from envs.hardware.client import FoldServerClient, FoldServerError
-
-from conftest import RES, ROOT
 
 SIM = ["--driver=sim", "--sim_backend=ideal", f"--resolution={RES}"]
 

@@ -7,13 +7,12 @@ import threading
 import time
 
 import pytest
+from helpers import ROOT, free_port
 from torchrl.envs.utils import check_env_specs
 
 from envs import make_env
 from envs.hardware.client import FoldServerClient, FoldServerError
 from foldrl.dataset import FoldDataset
-
-from conftest import ROOT, free_port
 
 RES = 64
 SIM = ["--driver=sim", "--sim_backend=sapien", f"--resolution={RES}"]

@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import RES, value
 from tensordict import TensorDict
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
@@ -11,8 +12,6 @@ from torchrl.envs.utils import check_env_specs
 from envs import FoldStatus, ResetMode, fold_action, make_env
 from envs.ideal import IdealFoldEnv
 from foldrl.policies import RandomFoldPolicy
-
-from conftest import RES, value
 
 
 def step(env, td, x, y, angle, distance):

@@ -9,14 +9,13 @@ from dataclasses import asdict
 
 import numpy as np
 import pytest
+from helpers import RES, rigid_pose
 from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, ResetMode, fold_action, make_env, reset_request
 from envs.appearance import locate_flat_towel
 from envs.goals import fold_to_action, get_goal, make_goal, run_program
 from envs.newton_cloth import ClothConfig, NewtonTowel
-
-from conftest import RES, rigid_pose
 
 
 @pytest.fixture(scope="module")
@@ -192,20 +191,10 @@ def test_held_cloth_is_stepped_with_the_held_schedule_and_free_cloth_with_the_fr
         assert q[0, 2] < held["default"][0, 2] - 0.02
 
 
-@pytest.mark.parametrize("truncation", ["per_colour", "per_iteration"])
-def test_a_diagonal_fold_lays_the_flap_on_top_with_either_truncation(truncation):
-    """DAT truncation keeps the layers apart whether it runs after every colour's sweep (Newton's own)
-    or once per VBD iteration: a corner carried over the diagonal to the opposite corner ends with
-    every particle of the flap above the lower layer's particle beneath it. For the once-per-iteration
-    one it also counts the truncation passes recorded in the captured frame: per substep one after
-    the solver's initialisation and one per iteration, not one per colour (so the override of Newton's
-    private methods is in effect on this Newton version)."""
-    towel = NewtonTowel(ClothConfig(self_contact_truncation=truncation))
-    k, iterations, _ = towel.config.schedule(True)
-    colours = len(towel.model.particle_color_groups)
-    if truncation == "per_iteration":  # both schedules' frames were captured (held, then free)
-        k_free, iterations_free, _ = towel.config.schedule(False)
-        assert colours > 1 and towel.solver.truncations == k * (1 + iterations) + k_free * (1 + iterations_free)
+def test_a_diagonal_fold_lays_the_flap_on_top():
+    """VBD's DAT truncation keeps the layers apart: a corner carried over the diagonal to the opposite
+    corner ends with every particle of the flap above the lower layer's particle beneath it."""
+    towel = NewtonTowel(ClothConfig())
     towel.reset_flat()
     rest = towel.rest[:, :2]
     start = int(np.argmin(rest.sum(axis=1)))  # the corner at (-x, -y)
@@ -295,60 +284,29 @@ def test_state_round_trip_reproduces_the_picture(sim):
     again = sim.reset(reset_request(ResetMode.KEEP))["pixels"].numpy()
     assert np.abs(again.astype(int) - pixels.astype(int)).max() <= 2
     # a state saved under other cloth settings is refused, naming them: here one saved with 3.33 ms x 4
-    # and without the free schedule, the detection or the truncation settings (an older format)
     old = copy.deepcopy(saved)
     old["fabric"]["towel"]["config"].update(substep=1 / 300, substeps_per_frame=10, iterations=4)
-    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection",
-                "self_contact_truncation"):
-        del old["fabric"]["towel"]["config"][key]
     old["fabric"]["towel"]["q"] = old["fabric"]["towel"]["q"] + [0.05, 0.0, 0.0]
     with pytest.raises(ValueError, match="other cloth settings") as refused:
         sim.set_state(old)
     message = str(refused.value)
     assert "substep 0.00333" in message and "(this env: 0.00166" in message
-    assert "self_contact_detection 'pre_post_init' (this env: 'pre_init')" in message  # detected twice then
-    assert "ClothConfig.from_saved(state['fabric']['towel']['config'])" in message
+    assert "ClothConfig.from_dict(state['fabric']['towel']['config'])" in message
+    # one saved by a version without a setting is refused by name, not completed with a guess
+    del old["fabric"]["towel"]["config"]["free_iterations"]
+    with pytest.raises(ValueError, match=r"missing keys \['free_iterations'\]"):
+        sim.set_state(old)
     assert np.abs(sim.towel.positions() - saved["fabric"]["towel"]["q"]).max() < 1e-6  # nothing was restored
 
 
-def test_physics_recorded_before_a_setting_existed_compares_equal_when_nothing_changed(sim):
-    """A dataset session recorded before the free schedule and the detection setting existed ran free
-    frames like held ones, detecting self-contact twice per substep: completed, it equals the record of
-    an env run that way today; a real change does not, and neither do today's defaults."""
-    today = sim.physical_settings()
-    then = copy.deepcopy(today)
-    then["cloth"] = asdict(ClothConfig(free_substeps_per_frame=20, free_iterations=3, self_contact_detection="pre_post_init",
-                                       free_self_contact_detection="pre_post_init"))
-    before = copy.deepcopy(then)
-    for key in ("free_substeps_per_frame", "free_iterations", "free_self_contact_detection", "self_contact_detection"):
-        del before["cloth"][key]
-    assert before != then and sim.complete_physical_settings(before) == then
-    assert sim.complete_physical_settings(before) != today  # today's defaults step free frames coarser
-    before["cloth"]["iterations"] = 4
-    completed = sim.complete_physical_settings(before)
-    assert completed != then and completed["cloth"]["free_iterations"] == 4  # as it was then
-    assert before["cloth"].get("free_iterations") is None  # the record itself is left as it was
-    # one recorded before the truncation setting existed truncated after every colour, as today's default
-    older = copy.deepcopy(today)
-    del older["cloth"]["self_contact_truncation"]
-    assert sim.complete_physical_settings(older) == today
-
-
-def test_a_saved_cloth_config_is_read_back_with_the_physics_it_was_run_with():
-    """``ClothConfig.from_saved`` round-trips a current config, and fills the settings added since an
-    old one was saved with what the towel did then; keys it does not know are refused by name."""
+def test_a_saved_cloth_config_is_read_back_exactly_and_other_versions_are_refused_by_key():
     current = ClothConfig(iterations=4, free_iterations=2)
-    assert ClothConfig.from_saved(asdict(current)) == current
-    before = {k: v for k, v in asdict(ClothConfig()).items() if not k.startswith("free_")}
-    before.pop("self_contact_detection")
-    before.pop("self_contact_truncation")
-    before.update(substep=1 / 300, substeps_per_frame=10, iterations=4)
-    old = ClothConfig.from_saved(before)
-    assert (old.free_substeps_per_frame, old.free_iterations) == (10, 4)
-    assert old.self_contact_detection == old.free_self_contact_detection == "pre_post_init"
-    assert old.self_contact_truncation == "per_colour"  # Newton's own, the only one before the setting existed
-    with pytest.raises(ValueError, match="keys this ClothConfig does not know: \\['stiffness'\\]"):
-        ClothConfig.from_saved({**before, "stiffness": 1.0})
+    assert ClothConfig.from_dict(asdict(current)) == current
+    with pytest.raises(ValueError, match=r"unknown keys \['stiffness'\], missing keys \[\]"):
+        ClothConfig.from_dict({**asdict(current), "stiffness": 1.0})
+    older = {k: v for k, v in asdict(current).items() if not k.startswith("free_")}
+    with pytest.raises(ValueError, match=r"missing keys \['free_iterations'"):
+        ClothConfig.from_dict(older)
 
 
 def test_soft_reset_drops_the_towel_somewhere_new(sim):
@@ -377,7 +335,6 @@ def test_bad_motion_settings_are_refused_by_name(setting):
         {"free_iterations": 0},
         {"substep": 0.0},
         {"self_contact_detection": "never"},
-        {"self_contact_truncation": "per_substep"},
     ],
 )
 def test_bad_cloth_settings_are_refused_by_name(setting):

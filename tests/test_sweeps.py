@@ -12,10 +12,9 @@ from pathlib import Path
 
 import pytest
 import yaml
+from helpers import ROOT
 
 from foldrl.sweep_runner import command_line, expected_grid, load_sweep, read_results, run_id, validate_sweep
-
-from conftest import ROOT
 
 SWEEPS = sorted((ROOT / "sweeps").glob("*.yaml"))
 
