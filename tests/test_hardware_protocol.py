@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import msgpack
+import numpy as np
 import pytest
 import zmq
 from helpers import RES, ROOT
@@ -197,3 +198,92 @@ def test_the_default_safety_limits_allow_every_fold_of_the_goal_library():
     assert 0.39 < longest <= limits.max_fold_distance
     assert limits.check([[0.0, 0.0, 0.0]], distance=longest) is None
     assert "exceeds the configured maximum" in limits.check([[0.0, 0.0, 0.0]], distance=limits.max_fold_distance + 0.01)
+
+
+def _fuzzed_messages(rng, token: str, n: int):
+    """``n`` requests: random bytes, valid folds (inside and outside the safety box), and valid
+    requests mutated (a key dropped or retyped, the token wrong or missing, bytes flipped)."""
+    junk = [None, True, -1, 2**63 - 1, -(2**63), float("nan"), float("inf"), "x" * 70, [], {}, b"\x00", {"a": [1]}, 1.5]
+
+    def fold_args():  # half on the towel with a modest distance, half anywhere
+        inner = rng.random() < 0.5
+        lo, hi = (0.3 * RES, 0.7 * RES) if inner else (-20, RES + 20)
+        return {"row": float(rng.uniform(lo, hi)), "col": float(rng.uniform(lo, hi)), "angle": float(rng.uniform(-7, 7)),
+                "distance": float(rng.uniform(0.02, 0.1) if inner else rng.uniform(-0.1, 0.6))}
+
+    for i in range(n):
+        kind = rng.integers(6)
+        m = P.request(str(rng.choice(["fold", "fold", "status", "observe", "abort", "home", "nuke"])), None)
+        m["id"] = f"fuzz-{i}"
+        m["token"] = token
+        if m["call"] == "fold":
+            m["args"] = fold_args()
+        if kind == 0:
+            yield bytes(rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8))
+            continue
+        if kind == 1:  # a key dropped, or set to junk
+            key = str(rng.choice(list(m)))
+            if rng.random() < 0.5:
+                del m[key]
+            else:
+                m[key] = junk[rng.integers(len(junk))]
+        elif kind == 2 and m.get("args"):  # an argument retyped or dropped
+            arg = str(rng.choice(list(m["args"])))
+            if rng.random() < 0.7:
+                m["args"][arg] = junk[rng.integers(len(junk))]
+            else:
+                del m["args"][arg]
+        elif kind == 3:  # the token wrong or missing
+            if rng.random() < 0.7:
+                m["token"] = str(rng.choice(["", "guess", token + "x", token[:-1]]))
+            else:
+                del m["token"]
+        payload = msgpack.packb(m, use_bin_type=True)
+        if kind == 4:  # bytes flipped
+            raw = bytearray(payload)
+            for at in rng.integers(0, len(raw), int(rng.integers(1, 4))):
+                raw[at] = int(rng.integers(256))
+            payload = bytes(raw)
+        yield payload  # kind 5: as built, valid
+
+
+def _valid_fold(payload: bytes, token: str) -> bool:
+    """Whether the server must run this request as a fold, by the protocol's own rules."""
+    try:
+        m = msgpack.unpackb(payload, raw=False)
+        if not isinstance(m, dict):
+            return False
+        _, call, _ = P.validate_request(m)
+    except Exception:
+        return False
+    return call == "fold" and m.get("token") == token
+
+
+def test_a_thousand_fuzzed_messages_run_only_valid_authenticated_folds_inside_the_box(fold_server, tmp_path):
+    """1000 random or mutated messages to a real server process with a token: every one is answered,
+    the server keeps serving, and the driver runs exactly the authenticated, schema-valid folds whose
+    plan lies inside the safety box (counted by the server, checked against the replies)."""
+    token = "fuzz-token-0123"
+    (tmp_path / "token").write_text(token)
+    server, address = fold_server(*SIM, f"--token_file={tmp_path / 'token'}")
+    rng = np.random.default_rng(0)
+    ran, refused_valid, answered, seen = 0, 0, 0, set()
+    for payload in _fuzzed_messages(rng, token, 1000):
+        reply = raw_call(address, payload, timeout_ms=30000)
+        answered += 1
+        assert isinstance(reply, dict) and isinstance(reply.get("ok"), bool), reply
+        valid = _valid_fold(payload, token)
+        if reply["ok"] and "status" in reply.get("result", {}) and valid and reply["id"] not in seen:
+            seen.add(reply["id"])  # a resent id is answered from the record, not run again
+            status = reply["result"]["status"]
+            if status in ("out_of_workspace", "no_op"):
+                refused_valid += 1
+            else:
+                ran += 1
+        if not valid and reply["ok"]:
+            m = msgpack.unpackb(payload, raw=False)
+            assert m.get("call") != "fold" and m.get("token") == token, m  # only valid non-fold calls succeed
+    status = raw_call(address, req("status", token=token))
+    assert status["ok"] and server.proc.poll() is None and answered == 1000
+    assert status["result"]["folds_run"] == ran  # nothing else reached the driver
+    assert ran >= 5 and refused_valid >= 5  # the fuzz did run folds, and refused some valid ones outside the box

@@ -161,7 +161,7 @@ def validate_request(message: dict[str, Any]) -> tuple[str, str, dict[str, Any]]
     if not (isinstance(request_id, str) and 0 < len(request_id) <= 64):
         raise ProtocolError("malformed", f"request id must be a string of 1-64 characters, got {request_id!r}")
     call = message.get("call")
-    if call not in CALLS:
+    if not isinstance(call, str) or call not in CALLS:
         raise ProtocolError("unknown_call", f"unknown call {call!r}; calls: {sorted(CALLS)}")
     args = message.get("args", {})
     if not isinstance(args, dict):

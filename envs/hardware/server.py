@@ -91,6 +91,7 @@ class FoldServer:
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._motion_loop, name="fold-server-motion", daemon=True)
         self.served = 0
+        self.folds_run = 0  # folds handed to the driver (after every check)
 
     # ------------------------------------------------------------------ serving thread
     def serve(self) -> None:
@@ -155,6 +156,9 @@ class FoldServer:
         except P.ProtocolError as err:
             self.log(f"refused a request: {err.code}: {err}")
             return answer(P.reply_error(request_id, self.session, err.code, str(err)))
+        except Exception as err:  # a message no check foresaw: refused, and the server keeps serving
+            self.log(f"refused a request: malformed: {type(err).__name__}: {err}")
+            return answer(P.reply_error(request_id, self.session, "malformed", f"unreadable request ({type(err).__name__})"))
         self.served += 1
         if call == "status":
             return answer(P.reply_ok(request_id, self.session, self._status()))
@@ -188,6 +192,7 @@ class FoldServer:
             "calibration": {"method": c.method, "created": c.created, "frame_shape": list(c.frame_shape),
                             "reprojection_error_mm": c.reprojection_error_mm},
             "busy": self._running is not None,
+            "folds_run": self.folds_run,
             "last_error": self._last_error,
             "limits": self.safety.to_dict(),
             "health": self.driver.health(),
@@ -256,6 +261,7 @@ class FoldServer:
         if refusal:
             self.log(f"refused fold at pixel {snapped}: {refusal}")
             return {"status": "out_of_workspace", "reason": refusal, "seconds": time.time() - t0, "pick_pixel": list(snapped)}
+        self.folds_run += 1
         return self._motion_result(self.driver.fold(plan), t0, pick_pixel=list(snapped))
 
     def _do_soft_reset(self) -> dict:
