@@ -171,6 +171,22 @@ def test_an_interrupted_training_exits_130_and_resumes_with_the_uninterrupted_lo
     assert (tmp_path / "cut" / "losses.csv").read_text() == (tmp_path / "straight" / "losses.csv").read_text()
 
 
+def test_a_training_killed_outright_resumes_from_its_last_checkpoint_with_the_same_losses(dataset, tmp_path):
+    steps = ["--steps=30", "--checkpoint_every=5"]
+    straight = _run(_train_args(dataset, tmp_path / "straight", *steps))
+    assert straight.returncode == 0, straight.stderr
+    args = [sys.executable, *_train_args(dataset, tmp_path / "cut", *steps)]
+    proc = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _wait_for_rows(tmp_path / "cut" / "losses.csv", 13, proc)  # past the checkpoint of step 10
+    proc.kill()
+    proc.wait(30)
+    kept = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)["step"]
+    assert kept % 5 == 0 and 10 <= kept < 30
+    resumed = _run(_train_args(dataset, tmp_path / "cut", *steps))
+    assert resumed.returncode == 0, resumed.stderr
+    assert (tmp_path / "cut" / "losses.csv").read_text() == (tmp_path / "straight" / "losses.csv").read_text()
+
+
 def _baseline_args(out, *extra):
     return ["recipes/random_baseline.py", "--env.resolution=32", "--eval.trials=5", "--eval.max_folds=4",
             "--eval.goals=small_inward,double_inward,triangle", "--eval.baselines=random", "--eval.progress=false",
