@@ -12,6 +12,7 @@ running the same command resumes.
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import Callable
 
@@ -29,6 +30,9 @@ def run_recipe(body: Callable[[], object], kept: str = "the dataset, the last ch
         # ConfigError, DatasetSettingsError, CheckpointError and DatasetDamagedError are ValueErrors
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of our output went away (``recipe --help | head``): end quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except ConnectionError as err:
         print(f"error: {err}\n{kept}; run the same command to resume", file=sys.stderr)
         return 3

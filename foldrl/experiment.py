@@ -10,7 +10,7 @@
 3. evaluates it under the protocol on the test-time grid ``test_grid``. ``rotations=0`` means the
    training grid. The no-scale ablation is evaluated on its trained distances only.
 4. writes ``out/metrics.json``, ``results.md`` / ``.csv`` and ``iou_curves.png``, and logs the
-   metrics to wandb.
+   metrics to the run's TorchRL logger (``train.logger``: wandb by default).
 
 The metrics:
 - ``success_rate``: the mean over goals of successes / trials (the sweeps' metric);
@@ -35,14 +35,23 @@ import numpy as np
 from foldrl.collection import collect
 from foldrl.config import apply_overrides, check_output_folder, config_to_dict, flat_config
 from foldrl.evaluation import pad_iou_curves
-from foldrl.pipeline import EvalConfig, baseline_policies, eval_env, evaluate_methods, greedy_policy, write_report
-from foldrl.settings import CollectConfig, GridConfig
+from foldrl.pipeline import (
+    BASELINES,
+    EvalConfig,
+    baseline_policies,
+    eval_env,
+    evaluate_methods,
+    greedy_policy,
+    write_report,
+)
+from foldrl.run_logger import check_logger, make_logger, wandb_run
+from foldrl.settings import PRESET_HELP, PRESETS, CollectConfig, GridConfig
+from foldrl.training import METHODS as LEARNED_METHODS
 from foldrl.training import TrainConfig, load_q, train
-from foldrl.wandb_run import start_run
 
 __all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS", "EXPERIMENT_PRESET_HELP"]
 
-METHODS = ("scaled", "noscale", "random", "oracle", "grid_oracle")
+METHODS = (*LEARNED_METHODS, *BASELINES)  # the learned methods (foldrl.training), then the baselines
 
 
 @dataclass
@@ -55,21 +64,13 @@ class ExperimentConfig:
     out: str = ""  # default runs/experiments/<method>_<backend>_<resolution>px_<rotations>x<scales>
 
 
-EXPERIMENT_PRESET_HELP = {
-    "paper": "the paper's settings: 200 px, 300 folds, 20k steps",
-    "cpu": "64 px, 1500 steps (the analytic env: minutes per run on a 2-core CPU)",
-    "tiny": "a smoke run: 32 px, 40 folds, 20 steps, 2 trials",
-}
-EXPERIMENT_PRESETS = {
-    "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "train.early_stop_loss": 0.05},
-    "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0},
-    "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
-             "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
-}
+EXPERIMENT_PRESETS, EXPERIMENT_PRESET_HELP = PRESETS, PRESET_HELP  # the one preset table (foldrl.settings)
 
 
 def _sweep_overrides(run, cfg) -> ExperimentConfig:
     """Values a wandb sweep put into ``wandb.config`` that name settings of ``cfg`` (they win)."""
+    if run is None:  # another logger: no sweep settings
+        return cfg
     known = flat_config(cfg)
     given = {k: v for k, v in dict(run.config).items() if k in known and v != known[k]}
     if not given:
@@ -89,13 +90,16 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
     out = Path(cfg.out or default_out(cfg))
     check_output_folder(out)
     out.mkdir(parents=True, exist_ok=True)
-    run = start_run(project=cfg.train.wandb_project, config=flat_config(cfg), dir=str(out))
+    check_logger(cfg.train.logger)
+    logger = make_logger(cfg.train.logger, out, f"{cfg.method}_{out.name}", cfg.train.wandb_project, flat_config(cfg))
+    run = wandb_run(logger) if logger is not None else None
     try:
         cfg = _sweep_overrides(run, cfg)
         if not cfg.out and Path(default_out(cfg)) != out:  # the sweep changed the settings the folder is named by
             out = Path(default_out(cfg))
             out.mkdir(parents=True, exist_ok=True)
-        run.config.update(flat_config(cfg), allow_val_change=True)
+        if run is not None:
+            run.config.update(flat_config(cfg), allow_val_change=True)
         (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
         data = collect(cfg.collect)
         train_grid = cfg.collect.grid.make()
@@ -105,7 +109,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         if cfg.method in ("scaled", "noscale"):
             train_cfg = TrainConfig(**{**config_to_dict(cfg.train), "method": cfg.method, "dataset": str(data.path),
                                        "out": str(out / "train")})
-            result = train(train_cfg, run=run)
+            result = train(train_cfg, logger=logger)
             steps = result.steps
             q = load_q(out / "train" / "checkpoint.pt", compute=cfg.train.compute)
             if test_grid.as_dict() != train_grid.as_dict():
@@ -134,10 +138,13 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             "train_steps": steps,
             "seconds": time.time() - start,
         }
-        run.log({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
-        run.summary.update({k: v for k, v in metrics.items() if k != "iou_curves"})
+        if logger is not None:
+            logger.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=steps)
+        if run is not None:
+            run.summary.update({k: v for k, v in metrics.items() if k != "iou_curves"})
         (out / "metrics.json").write_text(json.dumps({"config": flat_config(cfg), "metrics": metrics}, indent=2))
         print(header + "\n\n" + table + f"\n\nsuccess_rate {metrics['success_rate']:.3f}; wrote {out} in {metrics['seconds']:.0f} s")
         return metrics
     finally:
-        run.finish()
+        if logger is not None:
+            logger.close()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +41,7 @@ from foldrl.evaluation import (
 from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.qfunction import PixelQ
 from foldrl.reporting import plot_iou_curves, save_heatmap_figure, save_rollout_gif
-from foldrl.settings import CollectConfig
+from foldrl.settings import PRESET_HELP, PRESETS, CollectConfig
 from foldrl.training import TrainConfig, check_train_config, load_q, train
 
 __all__ = [
@@ -72,32 +73,7 @@ class PipelineConfig:
     out: str = ""  # the run's folder; default runs/dqn_<method>_<backend>_<resolution>px
 
 
-PIPELINE_PRESETS = {
-    "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "train.early_stop_loss": 0.05,
-              "eval.trials": 10},
-    # a fixed budget of 1500 steps: on the analytic env the paper's early stop (mean loss < 0.05) fires after
-    # ~560 steps, before the policy has learned most goals (measured: 1 goal at 557 steps, 5 at 2000)
-    "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
-    # the main job (./run.sh), sized for a 2-core CPU (< 30 min there): the committed 300-fold physical
-    # dataset (complete, so nothing is collected), 1000 steps of the scaled FCN-DQN with the CQL term on
-    # two threads, and the two goals it learns first on the learning curve (docs/results/learning_curve_
-    # sapien_64px/), 6 trials each beside the random policy and the grid oracle.
-    "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 300,
-               "collect.out": "datasets/random_sapien_64px_300", "train.steps": 1000, "train.early_stop_loss": 0.0,
-               "train.cql_weight": 0.3, "train.cql_temperature": 0.1, "train.cql_other_bins": 3, "train.threads": 2,
-               "eval.trials": 6, "eval.max_folds": 4, "eval.goals": ("small_inward", "double_inward"),
-               "eval.baselines": ("random", "grid_oracle"), "eval.test_grid": False, "eval.ablation": False},
-    "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
-             "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
-}
-
-
-PIPELINE_PRESET_HELP = {
-    "paper": "the paper's settings on the analytic env: 200 px, 300 folds, 20k steps (~34 h on a 2-core CPU)",
-    "cpu": "the paper's comparison on the analytic env at 64 px: 300 folds, 1500 steps per method, 10 trials (~20 min)",
-    "sapien": "the main job (./run.sh): the committed 300 physical folds, 1000 steps with the CQL term, two goals (~23 min)",
-    "tiny": "a smoke run of every stage on the analytic env: 40 folds, 20 steps, 2 trials (~30 s)",
-}
+PIPELINE_PRESETS, PIPELINE_PRESET_HELP = PRESETS, PRESET_HELP  # the one preset table (foldrl.settings)
 PIPELINE_FIXED = {
     "train.dataset": "the pipeline trains on the dataset at --collect.out",
     "train.out": "the pipeline trains into <out>/train (set --out)",
@@ -236,7 +212,11 @@ def pipeline_main(argv=None, method: str = "scaled") -> int:
 
     def body():
         base = apply_overrides(PipelineConfig(), {"train.method": method})
-        run_pipeline(parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py",
-                                  preset_help=PIPELINE_PRESET_HELP, fixed=PIPELINE_FIXED))
+        cfg = parse_config(base, argv, PIPELINE_PRESETS, prog=f"recipes/dqn_{method}.py",
+                           preset_help=PIPELINE_PRESET_HELP, fixed=PIPELINE_FIXED)
+        if cfg.collect.env.resolution >= 200 and cfg.train.steps >= 20000:
+            print(f"note: the paper's scale ({cfg.collect.env.resolution} px, {cfg.train.steps} steps) trains for ~34 h on "
+                  "a 2-core CPU; --preset=cpu takes ~20 min, --preset=tiny ~30 s (--help lists the presets)", file=sys.stderr)
+        run_pipeline(cfg)
 
     return run_recipe(body)

@@ -8,7 +8,8 @@ from envs import BACKENDS, FoldEnv, make_env
 from envs.camera import CameraModel
 from foldrl.action_grid import ActionGrid
 
-__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "COLLECT_PRESETS", "COLLECT_PRESET_HELP"]
+__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "PRESETS", "PRESET_HELP", "stage_presets", "COLLECT_PRESETS",
+           "COLLECT_PRESET_HELP"]
 
 
 @dataclass
@@ -106,11 +107,44 @@ class CollectConfig:
         }
 
 
-COLLECT_PRESET_HELP = {
-    "paper": "the paper's dataset: 300 folds at 200 px",
-    "cpu": "300 folds at 64 px (the analytic env: ~2 s; the physical backend: ~40 min on a 2-core CPU)",
+# The one preset table, in the pipeline's keys (collect.*, train.*, eval.*): the pipeline and the
+# single-method experiment use it as it is; collection uses its collect.* part.
+PRESET_HELP = {
+    "paper": "the paper's settings on the analytic env: 200 px, 300 folds, 20k steps (~34 h on a 2-core CPU)",
+    "cpu": "the paper's comparison on the analytic env at 64 px: 300 folds, 1500 steps per method, 10 trials (~20 min)",
+    "sapien": "the main job (./run.sh): the committed 300 physical folds, 1000 steps with the CQL term, two goals (~23 min)",
+    "tiny": "a smoke run of every stage on the analytic env: 40 folds, 20 steps, 2 trials (~30 s)",
 }
-COLLECT_PRESETS = {
-    "paper": {"env.resolution": 200, "size": 300},
-    "cpu": {"env.resolution": 64},
+PRESETS = {
+    "paper": {"collect.env.resolution": 200, "collect.size": 300, "train.steps": 20000, "train.early_stop_loss": 0.05,
+              "eval.trials": 10},
+    # a fixed budget of 1500 steps: on the analytic env the paper's early stop (mean loss < 0.05) fires after
+    # ~560 steps, before the policy has learned most goals (measured: 1 goal at 557 steps, 5 at 2000)
+    "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
+    # the main job (./run.sh), sized for a 2-core CPU (< 30 min there): the committed 300-fold physical
+    # dataset (complete, so nothing is collected), 1000 steps of the scaled FCN-DQN with the CQL term on
+    # two threads, and the two goals it learns first on the learning curve (docs/results/learning_curve_
+    # sapien_64px/), 6 trials each beside the random policy and the grid oracle.
+    "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 300,
+               "collect.out": "datasets/random_sapien_64px_300", "train.steps": 1000, "train.early_stop_loss": 0.0,
+               "train.cql_weight": 0.3, "train.cql_temperature": 0.1, "train.cql_other_bins": 3, "train.threads": 2,
+               "eval.trials": 6, "eval.max_folds": 4, "eval.goals": ("small_inward", "double_inward"),
+               "eval.baselines": ("random", "grid_oracle"), "eval.test_grid": False, "eval.ablation": False},
+    "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
+             "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
 }
+
+
+
+
+def stage_presets(stage: str) -> tuple[dict, dict]:
+    """The presets' settings of one stage (``"collect"``), its prefix removed, with a help line each."""
+    presets = {name: {k.removeprefix(stage + "."): v for k, v in values.items() if k.startswith(stage + ".")}
+               for name, values in PRESETS.items()}
+    presets = {name: values for name, values in presets.items() if values}
+    help_lines = {name: f"{PRESET_HELP[name].split(':')[0]}: " + ", ".join(f"{k}={v}" for k, v in values.items())
+                  for name, values in presets.items()}
+    return presets, help_lines
+
+
+COLLECT_PRESETS, COLLECT_PRESET_HELP = stage_presets("collect")

@@ -11,8 +11,9 @@ beside the checkpoint, for learning curves.
 Checkpoints (``<out>/checkpoint.pt``, atomically replaced every ``checkpoint_every`` steps and at
 the end) hold the online and target parameters, the optimiser, every random generator and the
 step, so a resumed run continues with exactly the losses the uninterrupted run would have had.
-Metrics go to wandb (offline unless ``WANDB_MODE`` says otherwise; disabled in tests) and to
-``<out>/losses.csv``.
+Metrics go to ``<out>/losses.csv`` (the resume-exact record the loss curve is drawn from) and to
+the TorchRL logger ``logger`` names (:mod:`foldrl.run_logger`: wandb, offline by default; csv;
+tensorboard; none).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from foldrl.objectives import FoldDQNLoss
 from foldrl.qfunction import PixelQ
 from foldrl.relabel import HindsightGoals, RandomRigidShift
 from foldrl.reporting import plot_loss_curve
-from foldrl.wandb_run import start_run
+from foldrl.run_logger import check_logger, make_logger
 
 __all__ = ["TrainConfig", "TrainResult", "check_train_config", "train", "build_q", "load_q"]
 
@@ -72,7 +73,8 @@ class TrainConfig:
     compute: str = "auto"  # fp32, bf16 (channels_last + bf16 autocast) or auto: the faster on this machine
     threads: int = 0  # torch threads (0: leave as is)
     progress: bool = True  # show a progress bar
-    wandb_project: str = "foldrl"  # wandb project (offline unless WANDB_MODE says otherwise)
+    logger: str = "wandb"  # TorchRL logger for the metrics: wandb (offline unless WANDB_MODE says otherwise), csv, tensorboard or none ("")
+    wandb_project: str = "foldrl"  # wandb project (logger wandb)
 
 
 @dataclass
@@ -127,11 +129,13 @@ def check_train_config(cfg: TrainConfig) -> None:
         raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {cfg.damaged!r}")
     if cfg.compute not in COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {cfg.compute!r}")
+    check_logger(cfg.logger)
     check_output_folder(cfg.out)
 
 
-def train(cfg: TrainConfig, run=None) -> TrainResult:
-    """Train (or resume) offline. ``run``: a wandb run to log into (an experiment's); by default its own."""
+def train(cfg: TrainConfig, logger=None) -> TrainResult:
+    """Train (or resume) offline. ``logger``: a TorchRL logger to log into (an experiment's); by
+    default its own, of the kind ``cfg.logger`` names."""
     if not cfg.dataset:
         raise ValueError("TrainConfig.dataset is required: the directory of a collected fold dataset")
     check_train_config(cfg)
@@ -209,9 +213,10 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         (out / "snapshots").mkdir(exist_ok=True)
         save_checkpoint({"meta": meta, "q": loss_module.export_q().state_dict(), "step": step}, out / "snapshots" / f"step_{step}.pt")
 
-    own_run = run is None
-    if own_run:
-        run = start_run(project=cfg.wandb_project, dir=str(out), config={**config_to_dict(cfg), "dataset_settings": settings})
+    own_logger = logger is None
+    if own_logger:
+        logger = make_logger(cfg.logger, out, f"train_{cfg.method}", cfg.wandb_project,
+                             {**config_to_dict(cfg), "dataset_settings": settings})
     csv_path = out / "losses.csv"
     header = "step,loss,q_taken,target,used\n"
     if step == 0 or not csv_path.exists():
@@ -239,7 +244,9 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
                 recent.append(value)
                 losses_csv.write(f"{step},{value:.6g},{float(metrics['q_taken']):.6g},{float(metrics['target']):.6g},{float(metrics['used']):.3g}\n")
                 if step % 10 == 0:
-                    run.log({k: float(v) for k, v in metrics.items()} | {"mean_loss": sum(recent) / len(recent)}, step=step)
+                    if logger is not None:
+                        logger.log_metrics({f"train/{k}": float(v) for k, v in metrics.items()}
+                                           | {"train/mean_loss": sum(recent) / len(recent)}, step=step)
                     bar.set_postfix(loss=f"{sum(recent) / len(recent):.4f}")
                 bar.update()
                 full = len(recent) == cfg.early_stop_window
@@ -259,8 +266,8 @@ def train(cfg: TrainConfig, run=None) -> TrainResult:
         losses_csv.close()
         if whole:
             save()
-        if own_run:
-            run.finish()
+        if own_logger and logger is not None:
+            logger.close()
     plot_loss_curve(csv_path, out / "loss_curve.png")
     (out / "train_summary.json").write_text(
         json.dumps({"steps": step, "stopped_early": stopped_early, "final_mean_loss": sum(recent) / max(1, len(recent)),

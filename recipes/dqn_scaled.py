@@ -3,7 +3,7 @@
 and write the results table and pictures.
 
     python recipes/dqn_scaled.py                    # analytic env at 200 px, 300 folds, 20k steps (paper settings)
-    python recipes/dqn_scaled.py --preset=cpu       # 64 px, 2000 steps
+    python recipes/dqn_scaled.py --preset=cpu       # 64 px, 1500 steps per method (~20 min on a 2-core CPU)
     python recipes/dqn_scaled.py --preset=tiny      # a smoke run
     python recipes/dqn_scaled.py --help             # every setting (--collect.*, --train.*, --eval.*)
 """

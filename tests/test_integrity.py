@@ -249,7 +249,18 @@ def test_wandb_that_cannot_start_leaves_the_run_going_with_a_warning(dataset, tm
            "FOLDRL_WANDB_TIMEOUT": "20", "HOME": str(tmp_path)}
     res = _run(_train_args(dataset, tmp_path / "t", "--steps=2"), env=env)
     assert res.returncode == 0, res.stderr
-    assert "warning: wandb did not start" in res.stderr and "continuing with wandb logging off" in res.stderr
+    assert "warning: wandb did not start" in res.stderr and "continuing with the csv logger" in res.stderr
     assert len((tmp_path / "t" / "losses.csv").read_text().splitlines()) == 3
+    assert (tmp_path / "t" / "logs" / "train_scaled" / "scalars").is_dir()
     res = _run(_train_args(dataset, tmp_path / "t2", "--steps=2"), env={**ENV, "WANDB_MODE": "loud"})
     assert "WANDB_MODE must be one of" in _one_line_error(res)
+    res = _run(_train_args(dataset, tmp_path / "t2", "--steps=2", "--logger=mlflow"))
+    assert "logger must be one of 'wandb', 'csv', 'tensorboard', '', got 'mlflow'" in _one_line_error(res)
+    assert not (tmp_path / "t2").exists()
+
+
+def test_the_csv_logger_writes_the_training_metrics(dataset, tmp_path):
+    res = _run(_train_args(dataset, tmp_path / "t", "--steps=20", "--logger=csv"))
+    assert res.returncode == 0, res.stderr
+    rows = (tmp_path / "t" / "logs" / "train_scaled" / "scalars" / "train" / "td_loss.csv").read_text().splitlines()
+    assert len(rows) == 2  # logged every 10 steps
