@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +36,6 @@ from foldrl.config import apply_overrides, check_output_folder, config_to_dict, 
 from foldrl.evaluation import pad_iou_curves
 from foldrl.pipeline import (
     BASELINES,
-    EvalConfig,
     baseline_policies,
     eval_env,
     evaluate_methods,
@@ -45,23 +43,13 @@ from foldrl.pipeline import (
     write_report,
 )
 from foldrl.run_logger import check_logger, make_logger, wandb_run
-from foldrl.settings import PRESET_HELP, PRESETS, CollectConfig, GridConfig
+from foldrl.settings import PRESET_HELP, PRESETS, ExperimentConfig
 from foldrl.training import METHODS as LEARNED_METHODS
 from foldrl.training import TrainConfig, load_q, train
 
 __all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS", "EXPERIMENT_PRESET_HELP"]
 
 METHODS = (*LEARNED_METHODS, *BASELINES)  # the learned methods (foldrl.training), then the baselines
-
-
-@dataclass
-class ExperimentConfig:
-    method: str = "scaled"  # scaled | noscale | random | oracle | grid_oracle
-    collect: CollectConfig = field(default_factory=CollectConfig)  # the dataset; its grid is the training grid
-    train: TrainConfig = field(default_factory=TrainConfig)
-    test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # rotations 0: the training grid
-    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False, baselines=(), ablation=False))
-    out: str = ""  # default runs/experiments/<method>_<backend>_<resolution>px_<rotations>x<scales>
 
 
 EXPERIMENT_PRESETS, EXPERIMENT_PRESET_HELP = PRESETS, PRESET_HELP  # the one preset table (foldrl.settings)

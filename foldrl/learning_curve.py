@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,25 +38,10 @@ from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
 from foldrl.policies import GreedyFoldPolicy
 from foldrl.qfunction import PixelQ
-from foldrl.settings import EnvConfig
+from foldrl.settings import CurveConfig
 from foldrl.training import load_q
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
-
-
-@dataclass
-class CurveConfig:
-    """``recipes/learning_curve.py``: evaluate the kept snapshots of training runs."""
-
-    runs: tuple[str, ...] = ()  # training folders (TrainConfig.out) holding snapshots/step_<k>.pt
-    env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien", resolution=64))
-    # seed 1: settings and checkpoints are chosen on this curve, the final tables use seed 0
-    eval: EvalConfig = field(default_factory=lambda: EvalConfig(
-        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, test_grid=False, baselines=(), ablation=False))
-    baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
-    centre_bias: float = 4.0  # of the random baseline
-    steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
-    out: str = "runs/learning_curve"
 
 
 def snapshot_steps(run: Path) -> dict[int, Path]:

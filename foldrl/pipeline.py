@@ -17,7 +17,6 @@ import csv
 import json
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +40,7 @@ from foldrl.evaluation import (
 from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.qfunction import PixelQ
 from foldrl.reporting import plot_iou_curves, save_heatmap_figure, save_rollout_gif
-from foldrl.settings import PRESET_HELP, PRESETS, CollectConfig
+from foldrl.settings import BASELINES, PRESET_HELP, PRESETS, EvalConfig, PipelineConfig
 from foldrl.training import TrainConfig, check_train_config, load_q, train
 
 __all__ = [
@@ -50,27 +49,6 @@ __all__ = [
 ]
 
 
-BASELINES = ("random", "oracle", "grid_oracle")
-
-
-@dataclass
-class EvalConfig:
-    trials: int = 10  # trials per goal (the paper: 10)
-    max_folds: int = 5  # folds per trial at most; a trial stops at success
-    goals: tuple[str, ...] = ()  # empty: every goal of the library
-    test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
-    baselines: tuple[str, ...] = BASELINES  # evaluated beside the policy: random, oracle, grid_oracle (empty: none)
-    ablation: bool = True  # also train the other method (no-scale beside scaled) on the same dataset
-    seed: int = 0  # the trials' jittered starts and the random baseline (the final tables use 0)
-    progress: bool = True  # show progress bars
-
-
-@dataclass
-class PipelineConfig:
-    collect: CollectConfig = field(default_factory=CollectConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    out: str = ""  # the run's folder; default runs/dqn_<method>_<backend>_<resolution>px
 
 
 PIPELINE_PRESETS, PIPELINE_PRESET_HELP = PRESETS, PRESET_HELP  # the one preset table (foldrl.settings)

@@ -6,9 +6,15 @@ from dataclasses import dataclass, field
 
 from envs import BACKENDS, FoldEnv, make_env
 from envs.camera import CameraModel
+from envs.goals import PAPER_GOALS
 from foldrl.action_grid import ActionGrid
 
-__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "PRESETS", "PRESET_HELP", "stage_presets", "COLLECT_PRESETS",
+BASELINES = ("random", "oracle", "grid_oracle")  # evaluated beside the learned policies
+CENTRE_BIAS = 4.0  # direction bias of the random policy toward the workspace centre (collection and the baseline)
+
+__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "PipelineConfig", "ExperimentConfig",
+           "CurveConfig", "EvaluateConfig", "RandomBaselineConfig", "CalibrateConfig", "CheckConfig", "RecordConfig",
+           "ReportConfig", "SweepConfig", "BASELINES", "CENTRE_BIAS", "PRESETS", "PRESET_HELP", "stage_presets", "COLLECT_PRESETS",
            "COLLECT_PRESET_HELP"]
 
 
@@ -73,7 +79,7 @@ class CollectConfig:
     out: str = ""  # dataset directory; default data/random_<backend>_<resolution>px
     seed: int = 0  # the random policy and the env
     soft_reset_every: int = 5  # folds between soft resets
-    centre_bias: float = 4.0  # direction bias of the random policy toward the workspace centre
+    centre_bias: float = CENTRE_BIAS  # direction bias of the random policy toward the workspace centre
     workers: int = 1  # parallel envs (TorchRL ParallelEnv) when > 1
     sheet_transitions: int = 8  # transitions shown in <out>/transitions.png (0: no picture)
     progress: bool = True  # show a progress bar
@@ -105,6 +111,151 @@ class CollectConfig:
             "centre_bias": self.centre_bias,
             "policy": "random",
         }
+
+
+@dataclass
+class TrainConfig:
+    dataset: str = ""  # the collected dataset's directory (required)
+    damaged: str = "stop"  # transitions failing their checksum: stop (refuse the dataset) or skip them
+    out: str = "runs/train"  # where the checkpoint, losses.csv and snapshots go; a rerun resumes from it
+    method: str = "scaled"  # scaled (the paper's method) or noscale (the ablation)
+    steps: int = 20000  # gradient steps (the paper: ~20k, until the early stop)
+    batch_size: int = 10  # transitions per step (the paper: 10)
+    lr: float = 1e-4  # Adam learning rate (the paper: 1e-4)
+    gamma: float = 0.5  # discount (the paper: 0.5)
+    her_ratio: float = 0.5  # share of samples whose goal is their next observation (else a random dataset observation)
+    target_update: int = 200  # steps between copies of the online net into the target net
+    cql_weight: float = 0.0  # weight of the discrete CQL term on goal-reaching samples (0: the paper's plain DQN)
+    cql_temperature: float = 1.0  # of the CQL term's logsumexp (1: TorchRL's DiscreteCQLLoss; small: near a max)
+    cql_other_bins: int = 0  # bins beside the taken one whose picks the CQL term also runs over (drawn per sample)
+    early_stop_loss: float = 0.05  # stop once the mean TD loss over the window is below this (0: never; the paper: 0.05)
+    early_stop_window: int = 500  # steps the early-stop mean runs over
+    augment_rotation_deg: float = 3.0  # random rotation of each sample, up to this (augmentation)
+    augment_shift_m: float = 0.005  # random shift of each sample, up to this, in metres
+    checkpoint_every: int = 500  # steps between checkpoints (a kill loses at most these)
+    snapshots: tuple[int, ...] = ()  # steps whose policy is also kept, as <out>/snapshots/step_<k>.pt (learning curves)
+    seed: int = 0  # network initialisation, sampling, relabelling and augmentation
+    compute: str = "auto"  # fp32, bf16 (channels_last + bf16 autocast) or auto: the faster on this machine
+    threads: int = 0  # torch threads (0: leave as is)
+    progress: bool = True  # show a progress bar
+    logger: str = "wandb"  # TorchRL logger for the metrics: wandb (offline unless WANDB_MODE says otherwise), csv, tensorboard or none ("")
+    wandb_project: str = "foldrl"  # wandb project (logger wandb)
+
+
+@dataclass
+class EvalConfig:
+    trials: int = 10  # trials per goal (the paper: 10)
+    max_folds: int = 5  # folds per trial at most; a trial stops at success
+    goals: tuple[str, ...] = ()  # empty: every goal of the library
+    test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
+    baselines: tuple[str, ...] = BASELINES  # evaluated beside the policy: random, oracle, grid_oracle (empty: none)
+    ablation: bool = True  # also train the other method (no-scale beside scaled) on the same dataset
+    seed: int = 0  # the trials' jittered starts and the random baseline (the final tables use 0)
+    progress: bool = True  # show progress bars
+
+
+@dataclass
+class PipelineConfig:
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    out: str = ""  # the run's folder; default runs/dqn_<method>_<backend>_<resolution>px
+
+
+@dataclass
+class ExperimentConfig:
+    method: str = "scaled"  # scaled | noscale | random | oracle | grid_oracle
+    collect: CollectConfig = field(default_factory=CollectConfig)  # the dataset; its grid is the training grid
+    train: TrainConfig = field(default_factory=TrainConfig)
+    test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # rotations 0: the training grid
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False, baselines=(), ablation=False))
+    out: str = ""  # default runs/experiments/<method>_<backend>_<resolution>px_<rotations>x<scales>
+
+
+@dataclass
+class CurveConfig:
+    """``recipes/learning_curve.py``: evaluate the kept snapshots of training runs."""
+
+    runs: tuple[str, ...] = ()  # training folders (TrainConfig.out) holding snapshots/step_<k>.pt
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien", resolution=64))
+    # seed 1: settings and checkpoints are chosen on this curve, the final tables use seed 0
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(
+        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, test_grid=False, baselines=(), ablation=False))
+    baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
+    centre_bias: float = CENTRE_BIAS  # of the random baseline
+    steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
+    out: str = "runs/learning_curve"
+
+
+@dataclass
+class EvaluateConfig:
+    checkpoint: str = ""  # the trained net to evaluate (a checkpoint.pt or a snapshot)
+    ablation_checkpoint: str = ""  # a second net evaluated beside it on its own training grid (e.g. the no-scale one)
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
+    grid: GridConfig = field(default_factory=GridConfig)  # the grid the checkpoint's net acts on (test-time bins)
+    centre_bias: float = CENTRE_BIAS  # direction bias of the random baseline (as in collection)
+    test_goals: tuple[str, ...] = ()  # goals the scaled net alone is evaluated on, on --grid and on the 16 x 5 grid
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    out: str = "runs/evaluate"  # results.md / results.csv / iou_curves.png go here
+
+
+@dataclass
+class RandomBaselineConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    centre_bias: float = CENTRE_BIAS  # direction bias of the random baseline (as in collection)
+    eval: EvalConfig = field(default_factory=EvalConfig)  # eval.baselines: which of random, oracle, grid_oracle
+    out: str = "runs/random_baseline"  # results.md / results.csv / iou_curves.png go here
+
+
+@dataclass
+class CalibrateConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    trials: int = 20
+    random_folds: int = 5
+    random_trials: int = -1  # random-policy episodes per goal; -1: as many as trials, 0: none
+    goals: str = "all"  # "all", "paper" (the six of Table 1) or comma-separated goal names
+    seed: int = 0
+    out: str = "runs/calibration"
+    write_docs: bool = False
+    progress: bool = True
+
+
+@dataclass
+class CheckConfig:
+    dataset: str = ""  # the dataset's directory (required)
+
+
+@dataclass
+class RecordConfig:
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien"))
+    goal: str = "triangle"
+    fold: int = 0  # which fold of the program (0 = first)
+    every: int = 2  # keep every n-th simulated frame
+    overview_resolution: int = 320
+    out: str = "docs/sapien_fold.gif"
+
+
+@dataclass
+class ReportConfig:
+    results: str = ""  # an offline runner's results.jsonl
+    wandb: str = ""  # or a wandb sweep, entity/project/sweep_id (needs a login)
+    sweep: str = ""  # the sweep YAML (default: sweep.yaml beside results.jsonl), to show missing runs
+    out: str = ""  # default: beside results.jsonl
+    title: str = ""
+    paper: bool = False  # add the paper's Table 1
+
+
+@dataclass
+class SweepConfig:
+    sweep: str = ""  # the wandb sweep YAML
+    out: str = ""  # default runs/sweeps/<yaml name>
+    parallel: int = 1  # runs at a time (their threads share the cores)
+    run_cap: int = 0  # random/bayes: how many runs (0: the YAML's run_cap)
+    extra: str = ""  # arguments appended to every run's command, e.g. "--preset=tiny --eval.trials=2"
+    retry_failed: bool = True  # run failed runs again
+    wandb_mode: str = "offline"  # offline | disabled
+    progress: bool = True
 
 
 # The one preset table, in the pipeline's keys (collect.*, train.*, eval.*): the pipeline and the

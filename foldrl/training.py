@@ -41,40 +41,12 @@ from foldrl.qfunction import PixelQ
 from foldrl.relabel import HindsightGoals, RandomRigidShift
 from foldrl.reporting import plot_loss_curve
 from foldrl.run_logger import check_logger, make_logger
+from foldrl.settings import TrainConfig
 
 __all__ = ["TrainConfig", "TrainResult", "check_train_config", "train", "build_q", "load_q"]
 
 METHODS = ("scaled", "noscale")
 PAPER_EARLY_STOP_LOSS = 0.05  # the paper's rule; the step where it would have fired is recorded whatever early_stop_loss says
-
-
-@dataclass
-class TrainConfig:
-    dataset: str = ""  # the collected dataset's directory (required)
-    damaged: str = "stop"  # transitions failing their checksum: stop (refuse the dataset) or skip them
-    out: str = "runs/train"  # where the checkpoint, losses.csv and snapshots go; a rerun resumes from it
-    method: str = "scaled"  # scaled (the paper's method) or noscale (the ablation)
-    steps: int = 20000  # gradient steps (the paper: ~20k, until the early stop)
-    batch_size: int = 10  # transitions per step (the paper: 10)
-    lr: float = 1e-4  # Adam learning rate (the paper: 1e-4)
-    gamma: float = 0.5  # discount (the paper: 0.5)
-    her_ratio: float = 0.5  # share of samples whose goal is their next observation (else a random dataset observation)
-    target_update: int = 200  # steps between copies of the online net into the target net
-    cql_weight: float = 0.0  # weight of the discrete CQL term on goal-reaching samples (0: the paper's plain DQN)
-    cql_temperature: float = 1.0  # of the CQL term's logsumexp (1: TorchRL's DiscreteCQLLoss; small: near a max)
-    cql_other_bins: int = 0  # bins beside the taken one whose picks the CQL term also runs over (drawn per sample)
-    early_stop_loss: float = 0.05  # stop once the mean TD loss over the window is below this (0: never; the paper: 0.05)
-    early_stop_window: int = 500  # steps the early-stop mean runs over
-    augment_rotation_deg: float = 3.0  # random rotation of each sample, up to this (augmentation)
-    augment_shift_m: float = 0.005  # random shift of each sample, up to this, in metres
-    checkpoint_every: int = 500  # steps between checkpoints (a kill loses at most these)
-    snapshots: tuple[int, ...] = ()  # steps whose policy is also kept, as <out>/snapshots/step_<k>.pt (learning curves)
-    seed: int = 0  # network initialisation, sampling, relabelling and augmentation
-    compute: str = "auto"  # fp32, bf16 (channels_last + bf16 autocast) or auto: the faster on this machine
-    threads: int = 0  # torch threads (0: leave as is)
-    progress: bool = True  # show a progress bar
-    logger: str = "wandb"  # TorchRL logger for the metrics: wandb (offline unless WANDB_MODE says otherwise), csv, tensorboard or none ("")
-    wandb_project: str = "foldrl"  # wandb project (logger wandb)
 
 
 @dataclass

@@ -15,26 +15,12 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.goals import GOALS, PAPER_GOALS, save_goal_sheet
 from foldrl.config import ConfigError, parse_config
-from foldrl.settings import EnvConfig
+from foldrl.settings import CalibrateConfig
 from foldrl.success_calibration import calibrate_success
-
-
-@dataclass
-class CalibrateConfig:
-    env: EnvConfig = field(default_factory=EnvConfig)
-    trials: int = 20
-    random_folds: int = 5
-    random_trials: int = -1  # random-policy episodes per goal; -1: as many as trials, 0: none
-    goals: str = "all"  # "all", "paper" (the six of Table 1) or comma-separated goal names
-    seed: int = 0
-    out: str = "runs/calibration"
-    write_docs: bool = False
-    progress: bool = True
 
 
 def main(argv=None) -> int:

@@ -9,16 +9,11 @@ the damaged file or transitions named, otherwise.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 from foldrl.cli import run_recipe
 from foldrl.config import parse_config
 from foldrl.dataset import FoldDataset
-
-
-@dataclass
-class CheckConfig:
-    dataset: str = ""  # the dataset's directory (required)
+from foldrl.settings import CheckConfig
 
 
 def main(argv=None) -> int:

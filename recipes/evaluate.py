@@ -15,7 +15,6 @@ from training: the scaled net is evaluated there on ``--grid`` and on the 16 x 5
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.goals import PAPER_GOALS
@@ -31,20 +30,8 @@ from foldrl.pipeline import (
     greedy_policy,
     write_report,
 )
-from foldrl.settings import EnvConfig, GridConfig
+from foldrl.settings import EvaluateConfig
 from foldrl.training import load_q
-
-
-@dataclass
-class EvaluateConfig:
-    checkpoint: str = ""  # the trained net to evaluate (a checkpoint.pt or a snapshot)
-    ablation_checkpoint: str = ""  # a second net evaluated beside it on its own training grid (e.g. the no-scale one)
-    env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
-    grid: GridConfig = field(default_factory=GridConfig)  # the grid the checkpoint's net acts on (test-time bins)
-    centre_bias: float = 4.0  # direction bias of the random baseline (as in collection)
-    test_goals: tuple[str, ...] = ()  # goals the scaled net alone is evaluated on, on --grid and on the 16 x 5 grid
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    out: str = "runs/evaluate"  # results.md / results.csv / iou_curves.png go here
 
 
 def _name(q, grid) -> str:

@@ -7,30 +7,19 @@ and the grid oracle (each goal's program snapped to ``grid``, the bins a learned
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, check_output_folder, parse_config
 from foldrl.pipeline import (
     BASELINES,
-    EvalConfig,
     baseline_policies,
     check_eval,
     eval_env,
     evaluate_methods,
     write_report,
 )
-from foldrl.settings import EnvConfig, GridConfig
-
-
-@dataclass
-class RandomBaselineConfig:
-    env: EnvConfig = field(default_factory=EnvConfig)
-    grid: GridConfig = field(default_factory=GridConfig)
-    centre_bias: float = 4.0  # direction bias of the random baseline (as in collection)
-    eval: EvalConfig = field(default_factory=EvalConfig)  # eval.baselines: which of random, oracle, grid_oracle
-    out: str = "runs/random_baseline"  # results.md / results.csv / iou_curves.png go here
+from foldrl.settings import RandomBaselineConfig
 
 
 def main(argv=None) -> int:

@@ -11,7 +11,6 @@ so it moves with the fold) and an overview camera on the right.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -21,17 +20,7 @@ import numpy as np
 from envs import reset_request
 from envs.goals import fold_to_action, get_goal
 from foldrl.config import ConfigError, parse_config
-from foldrl.settings import EnvConfig
-
-
-@dataclass
-class RecordConfig:
-    env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien"))
-    goal: str = "triangle"
-    fold: int = 0  # which fold of the program (0 = first)
-    every: int = 2  # keep every n-th simulated frame
-    overview_resolution: int = 320
-    out: str = "docs/sapien_fold.gif"
+from foldrl.settings import RecordConfig
 
 
 def main(argv=None) -> int:

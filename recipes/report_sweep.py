@@ -9,22 +9,12 @@ bin resolutions, IoU over folds per method. Failed and missing runs are shown as
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 from foldrl.config import ConfigError, parse_config
+from foldrl.settings import ReportConfig
 from foldrl.sweep_report import load_wandb_sweep, write_sweep_report
 from foldrl.sweep_runner import SweepError, expected_grid, load_sweep, read_results
-
-
-@dataclass
-class ReportConfig:
-    results: str = ""  # an offline runner's results.jsonl
-    wandb: str = ""  # or a wandb sweep, entity/project/sweep_id (needs a login)
-    sweep: str = ""  # the sweep YAML (default: sweep.yaml beside results.jsonl), to show missing runs
-    out: str = ""  # default: beside results.jsonl
-    title: str = ""
-    paper: bool = False  # add the paper's Table 1
 
 
 def main(argv=None) -> int:

@@ -15,23 +15,11 @@ from __future__ import annotations
 
 import shlex
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 from foldrl.config import ConfigError, parse_config
+from foldrl.settings import SweepConfig
 from foldrl.sweep_runner import LocalSweep, SweepError
-
-
-@dataclass
-class SweepConfig:
-    sweep: str = ""  # the wandb sweep YAML
-    out: str = ""  # default runs/sweeps/<yaml name>
-    parallel: int = 1  # runs at a time (their threads share the cores)
-    run_cap: int = 0  # random/bayes: how many runs (0: the YAML's run_cap)
-    extra: str = ""  # arguments appended to every run's command, e.g. "--preset=tiny --eval.trials=2"
-    retry_failed: bool = True  # run failed runs again
-    wandb_mode: str = "offline"  # offline | disabled
-    progress: bool = True
 
 
 def main(argv=None) -> int:

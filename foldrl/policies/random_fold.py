@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from foldrl.action_grid import ActionGrid
+from foldrl.settings import CENTRE_BIAS
 
 __all__ = ["RandomFoldPolicy"]
 
@@ -30,7 +31,7 @@ class RandomFoldPolicy(TensorDictModuleBase):
     in_keys = ["fabric_mask"]
     out_keys = ["action", "rotation_index", "scale_index"]
 
-    def __init__(self, grid: ActionGrid | None = None, centre_bias: float = 4.0, seed: int | None = None) -> None:
+    def __init__(self, grid: ActionGrid | None = None, centre_bias: float = CENTRE_BIAS, seed: int | None = None) -> None:
         super().__init__()
         if not (math.isfinite(centre_bias) and centre_bias >= 0):
             raise ValueError(f"centre_bias must be a finite number >= 0, got {centre_bias!r}")
