@@ -22,10 +22,11 @@ __all__ = ["run_recipe"]
 
 
 def run_recipe(body: Callable[[], object], kept: str = "the dataset, the last checkpoint and every finished evaluation trial are saved") -> int:
-    """Run ``body`` (parse the settings, do the work, print the result); return the exit code."""
+    """Run ``body`` (parse the settings, do the work, print the result); return the exit code (0, or
+    the int ``body`` returns: the sweep's 1 when runs failed)."""
     terminate_as_interrupt()
     try:
-        body()
+        code = body()
     except (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError, ValueError) as err:
         # ConfigError, DatasetSettingsError, CheckpointError and DatasetDamagedError are ValueErrors
         print(f"error: {err}", file=sys.stderr)
@@ -39,4 +40,4 @@ def run_recipe(body: Callable[[], object], kept: str = "the dataset, the last ch
     except KeyboardInterrupt:
         print(f"\ninterrupted: {kept}; run the same command to resume", file=sys.stderr)
         return 130
-    return 0
+    return code if isinstance(code, int) else 0

@@ -13,27 +13,26 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 
 from envs.goals import GOALS, PAPER_GOALS, save_goal_sheet
+from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
 from foldrl.settings import CalibrateConfig
 from foldrl.success_calibration import calibrate_success
 
 
 def main(argv=None) -> int:
-    try:
-        cfg = parse_config(CalibrateConfig(), argv, prog="recipes/calibrate_success.py")
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return run_recipe(lambda: _calibrate(parse_config(CalibrateConfig(), argv, prog="recipes/calibrate_success.py")),
+                      kept="nothing is kept (a calibration writes at its end)")
+
+
+def _calibrate(cfg: CalibrateConfig) -> None:
     goals = {"all": list(GOALS), "paper": list(PAPER_GOALS)}.get(cfg.goals, [g for g in cfg.goals.split(",") if g])
     unknown = [g for g in goals if g not in GOALS]
     if unknown:
-        print(f"error: unknown goals {unknown}; choose 'all', 'paper' or names from {sorted(GOALS)}", file=sys.stderr)
-        return 2
+        raise ConfigError(f"unknown goals {unknown}; choose 'all', 'paper' or names from {sorted(GOALS)}")
     env = cfg.env.make(seed=cfg.seed)
     tag = f"{cfg.env.backend}_{cfg.env.resolution}px"
     out = Path(cfg.out)
@@ -61,7 +60,6 @@ def main(argv=None) -> int:
             f"--goals={cfg.goals} --write_docs=true` "
             f"({seconds:.0f} s on this machine).\n\n{text}\n"
         )
-    return 0
 
 
 if __name__ == "__main__":

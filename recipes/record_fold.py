@@ -10,7 +10,6 @@ so it moves with the fold) and an overview camera on the right.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import cv2
@@ -19,25 +18,25 @@ import numpy as np
 
 from envs import reset_request
 from envs.goals import fold_to_action, get_goal
+from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
 from foldrl.settings import RecordConfig
 
 
 def main(argv=None) -> int:
-    try:
-        cfg = parse_config(RecordConfig(), argv, prog="recipes/record_fold.py")
-        program = get_goal(cfg.goal)
-    except (ConfigError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return run_recipe(lambda: _record(parse_config(RecordConfig(), argv, prog="recipes/record_fold.py")),
+                      kept="nothing is kept (the GIF is written at the end)")
+
+
+def _record(cfg: RecordConfig) -> None:
+    program = get_goal(cfg.goal)
     folds = program.for_towel(cfg.env.towel_size)
     if not (0 <= cfg.fold < len(folds)) or cfg.every < 1:
-        print(f"error: --fold must be in [0, {len(folds) - 1}] for {cfg.goal!r} and --every >= 1", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--fold must be in [0, {len(folds) - 1}] for {cfg.goal!r} and --every >= 1")
     env = cfg.env.make(overview_resolution=cfg.overview_resolution)
     if not hasattr(env, "start_recording"):
-        print(f"error: backend {cfg.env.backend!r} cannot record frames; use --env.backend=sapien", file=sys.stderr)
-        return 2
+        env.close()
+        raise ConfigError(f"backend {cfg.env.backend!r} cannot record frames; use --env.backend=sapien")
     td = env.reset(reset_request("flat"))
     frames = []
     for i, fold in enumerate(folds[: cfg.fold + 1]):
@@ -57,7 +56,6 @@ def main(argv=None) -> int:
     imageio.mimsave(out, pictures, duration=durations, loop=0)
     print(f"{out}: {len(pictures)} frames of fold {cfg.fold} of {cfg.goal!r} (wrist camera | overview camera)")
     env.close()
-    return 0
 
 
 if __name__ == "__main__":

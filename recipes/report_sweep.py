@@ -8,17 +8,17 @@ bin resolutions, IoU over folds per method. Failed and missing runs are shown as
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
+from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
 from foldrl.settings import ReportConfig
 from foldrl.sweep_report import load_wandb_sweep, write_sweep_report
-from foldrl.sweep_runner import SweepError, expected_grid, load_sweep, read_results
+from foldrl.sweep_runner import expected_grid, load_sweep, read_results
 
 
 def main(argv=None) -> int:
-    try:
+    def body():
         cfg = parse_config(ReportConfig(), argv, prog="recipes/report_sweep.py")
         if bool(cfg.results) == bool(cfg.wandb):
             raise ConfigError("give one of --results=<results.jsonl> or --wandb=<entity/project/sweep_id>")
@@ -41,11 +41,9 @@ def main(argv=None) -> int:
             if config["method"] == "grid":
                 expected = expected_grid(config)
         text = write_sweep_report(records, out, expected=expected, title=cfg.title, paper=cfg.paper)
-    except (ConfigError, SweepError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(text + f"\nwrote {out}/table.md, table.csv and the plots")
-    return 0
+        print(text + f"\nwrote {out}/table.md, table.csv and the plots")
+
+    return run_recipe(body, kept="nothing is lost (a report only reads)")
 
 
 if __name__ == "__main__":

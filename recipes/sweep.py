@@ -14,16 +14,16 @@ finished runs are not run again. With a wandb account use wandb itself instead:
 from __future__ import annotations
 
 import shlex
-import sys
 from pathlib import Path
 
+from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
 from foldrl.settings import SweepConfig
-from foldrl.sweep_runner import LocalSweep, SweepError
+from foldrl.sweep_runner import LocalSweep
 
 
 def main(argv=None) -> int:
-    try:
+    def body():
         cfg = parse_config(SweepConfig(), argv, prog="recipes/sweep.py")
         if not cfg.sweep:
             raise ConfigError("--sweep=<sweeps/x.yaml> is required")
@@ -33,15 +33,11 @@ def main(argv=None) -> int:
         sweep = LocalSweep(cfg.sweep, out, parallel=cfg.parallel, run_cap=cfg.run_cap or None, extra_args=tuple(shlex.split(cfg.extra)),
                            retry_failed=cfg.retry_failed, wandb_mode=cfg.wandb_mode, progress=cfg.progress)
         records = sweep.run()
-    except (ConfigError, SweepError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("\ninterrupted: finished runs are recorded; run the same command again to go on", file=sys.stderr)
-        return 130
-    states = [r["state"] for r in records.values()]
-    print(f"sweep {out}: {states.count('finished')} finished, {states.count('failed')} failed; results {out}/results.jsonl")
-    return 0 if "failed" not in states else 1
+        states = [r["state"] for r in records.values()]
+        print(f"sweep {out}: {states.count('finished')} finished, {states.count('failed')} failed; results {out}/results.jsonl")
+        return 0 if "failed" not in states else 1
+
+    return run_recipe(body, kept="finished runs are recorded")
 
 
 if __name__ == "__main__":
