@@ -211,12 +211,12 @@ def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path
 
 def test_the_tiny_preset_gives_the_reference_results_and_losses(tmp_path):
     """Refactors keep behaviour: the tiny preset's results.csv and both losses.csv equal the files in
-    tests/data/tiny_reference/, written by the code before the refactor of the recipes, configs and
+    tests/reference/tiny/, written by the code before the refactor of the recipes, configs and
     logging (this machine type). A deliberate change of the learner or the protocol rewrites them."""
     out, data = tmp_path / "tiny", tmp_path / "data"
     res = _run(["recipes/dqn_scaled.py", "--preset=tiny", f"--out={out}", f"--collect.out={data}", *QUIET])
     assert res.returncode == 0, res.stderr
-    ref = ROOT / "tests" / "data" / "tiny_reference"
+    ref = ROOT / "tests" / "reference" / "tiny"
     assert (out / "results.csv").read_text() == (ref / "results.csv").read_text()
     assert (out / "train" / "losses.csv").read_text() == (ref / "losses_scaled.csv").read_text()
     assert (out / "train_noscale" / "losses.csv").read_text() == (ref / "losses_noscale.csv").read_text()
