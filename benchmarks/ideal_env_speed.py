@@ -12,7 +12,7 @@ import torch
 
 from envs import ResetMode, make_env, reset_request
 from envs.goals import run_program
-from foldrl.policies import RandomFoldPolicy
+from foldrl.agent.policies import RandomFoldPolicy
 
 
 def per_fold_ms(resolution: int, folds: int = 100, with_goal: bool = False) -> float:

@@ -164,7 +164,7 @@ def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> f
 
     from torchrl.envs import ParallelEnv
 
-    from foldrl.policies import RandomFoldPolicy
+    from foldrl.agent.policies import RandomFoldPolicy
 
     env = ParallelEnv(workers, [functools.partial(make_env, "sapien", resolution=resolution, seed=i) for i in range(workers)])
     policy = RandomFoldPolicy(seed=0)
@@ -184,7 +184,7 @@ def random_fold_statuses(name: str, resolution: int, folds: int, seed: int) -> d
     from collections import Counter
 
     from envs import FoldStatus, ResetMode
-    from foldrl.policies import RandomFoldPolicy
+    from foldrl.agent.policies import RandomFoldPolicy
 
     _, cloth_kw, env_kw = VARIANTS[name]
     env = make_env("sapien", resolution=resolution, cloth=ClothConfig(**cloth_kw), seed=seed,

@@ -22,12 +22,12 @@ import torch
 from tensordict import TensorDict
 
 from envs import ResetMode, make_env
-from foldrl.action_grid import TRAIN_GRID
-from foldrl.compute import choose_compute
-from foldrl.models import FoldFCN
-from foldrl.objectives import FoldDQNLoss
-from foldrl.policies import RandomFoldPolicy
-from foldrl.qfunction import PixelQ
+from foldrl.agent.action_grid import TRAIN_GRID
+from foldrl.agent.compute import choose_compute
+from foldrl.agent.models import FoldFCN
+from foldrl.agent.objectives import FoldDQNLoss
+from foldrl.agent.policies import RandomFoldPolicy
+from foldrl.agent.qfunction import PixelQ
 
 
 def fcn_macs(size: int, out_channels: int = 1) -> int:

@@ -38,7 +38,7 @@ images alike:
 ``iou`` is reported besides, unregistered, as the paper's progress measure (its Fig. 4).
 
 The default thresholds are calibrated by ``recipes/calibrate_success.py`` (method in
-:mod:`foldrl.success_calibration`, numbers per backend and resolution in
+:mod:`foldrl.evaluation.success_calibration`, numbers per backend and resolution in
 ``docs/success_calibration_<backend>_<px>px.md``): each goal's own fold program, executed from the
 standard flat start, must count as success in >= 95% of trials, while the start, the other goals'
 programs and the random policy rarely do.

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from envs import BACKENDS, FoldEnv, make_env
 from envs.camera import CameraModel
 from envs.goals import PAPER_GOALS
-from foldrl.action_grid import ActionGrid
+from foldrl.agent.action_grid import ActionGrid
 
 BASELINES = ("random", "oracle", "grid_oracle")  # evaluated beside the learned policies
 CENTRE_BIAS = 4.0  # direction bias of the random policy toward the workspace centre (collection and the baseline)

@@ -19,8 +19,8 @@ from pathlib import Path
 from envs.goals import GOALS, PAPER_GOALS, save_goal_sheet
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
+from foldrl.evaluation.success_calibration import calibrate_success
 from foldrl.settings import CalibrateConfig
-from foldrl.success_calibration import calibrate_success
 
 
 def main(argv=None) -> int:

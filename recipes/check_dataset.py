@@ -12,7 +12,7 @@ import time
 
 from foldrl.cli import run_recipe
 from foldrl.config import parse_config
-from foldrl.dataset import FoldDataset
+from foldrl.data.dataset import FoldDataset
 from foldrl.settings import CheckConfig
 
 

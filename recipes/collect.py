@@ -14,8 +14,8 @@ from __future__ import annotations
 import os
 
 from foldrl.cli import run_recipe
-from foldrl.collection import collect
 from foldrl.config import parse_config
+from foldrl.data.collection import collect
 from foldrl.settings import COLLECT_PRESET_HELP, COLLECT_PRESETS, CollectConfig
 
 

@@ -4,7 +4,7 @@
     python recipes/dqn_noscale.py --preset=cpu
 """
 
-from foldrl.pipeline import pipeline_main
+from foldrl.experiments.pipeline import pipeline_main
 
 if __name__ == "__main__":
     raise SystemExit(pipeline_main(method="noscale"))

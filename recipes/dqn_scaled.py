@@ -8,7 +8,7 @@ and write the results table and pictures.
     python recipes/dqn_scaled.py --help             # every setting (--collect.*, --train.*, --eval.*)
 """
 
-from foldrl.pipeline import pipeline_main
+from foldrl.experiments.pipeline import pipeline_main
 
 if __name__ == "__main__":
     raise SystemExit(pipeline_main(method="scaled"))

@@ -18,10 +18,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from envs.goals import PAPER_GOALS
-from foldrl.action_grid import TEST_GRID
+from foldrl.agent.action_grid import TEST_GRID
+from foldrl.agent.training import load_q
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, check_output_folder, parse_config
-from foldrl.pipeline import (
+from foldrl.experiments.pipeline import (
     EvalConfig,
     baseline_policies,
     check_eval,
@@ -31,7 +32,6 @@ from foldrl.pipeline import (
     write_report,
 )
 from foldrl.settings import EvaluateConfig
-from foldrl.training import load_q
 
 
 def _name(q, grid) -> str:

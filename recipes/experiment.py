@@ -16,7 +16,7 @@ import os
 
 from foldrl.cli import run_recipe
 from foldrl.config import parse_config
-from foldrl.experiment import EXPERIMENT_PRESET_HELP, EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
+from foldrl.experiments.experiment import EXPERIMENT_PRESET_HELP, EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
 
 
 def main(argv=None) -> int:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from foldrl.cli import run_recipe
 from foldrl.config import parse_config
-from foldrl.learning_curve import CurveConfig, run_learning_curve
+from foldrl.evaluation.learning_curve import CurveConfig, run_learning_curve
 
 
 def main(argv=None) -> int:

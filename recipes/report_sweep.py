@@ -12,9 +12,9 @@ from pathlib import Path
 
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
+from foldrl.experiments.sweep_report import load_wandb_sweep, write_sweep_report
+from foldrl.experiments.sweep_runner import expected_grid, load_sweep, read_results
 from foldrl.settings import ReportConfig
-from foldrl.sweep_report import load_wandb_sweep, write_sweep_report
-from foldrl.sweep_runner import expected_grid, load_sweep, read_results
 
 
 def main(argv=None) -> int:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, parse_config
+from foldrl.experiments.sweep_runner import LocalSweep
 from foldrl.settings import SweepConfig
-from foldrl.sweep_runner import LocalSweep
 
 
 def main(argv=None) -> int:

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import os
 
+from foldrl.agent.training import TrainConfig, train
 from foldrl.cli import run_recipe
 from foldrl.config import parse_config
-from foldrl.training import TrainConfig, train
 
 
 def main(argv=None) -> int:

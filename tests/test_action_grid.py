@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from foldrl.action_grid import TEST_GRID, TRAIN_GRID, ActionGrid, GridGeometry
+from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, ActionGrid, GridGeometry
 
 
 def test_bins_and_distances():

@@ -47,7 +47,7 @@ def test_help_lists_the_values_a_run_would_use(capsys):
 
 
 def test_help_explains_every_setting_and_preset_and_hides_what_the_recipe_sets(capsys):
-    from foldrl.pipeline import PIPELINE_FIXED, PIPELINE_PRESET_HELP, PIPELINE_PRESETS, PipelineConfig
+    from foldrl.experiments.pipeline import PIPELINE_FIXED, PIPELINE_PRESET_HELP, PIPELINE_PRESETS, PipelineConfig
 
     with pytest.raises(SystemExit):
         parse_config(PipelineConfig(), ["--help"], PIPELINE_PRESETS, preset_help=PIPELINE_PRESET_HELP, fixed=PIPELINE_FIXED)

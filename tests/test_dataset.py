@@ -12,9 +12,9 @@ import cv2
 import pytest
 import torch
 
-from foldrl.collection import collect
 from foldrl.config import parse_config
-from foldrl.dataset import DatasetSettingsError, FoldDataset, transition_checksums
+from foldrl.data.collection import collect
+from foldrl.data.dataset import DatasetSettingsError, FoldDataset, transition_checksums
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,7 +23,7 @@ from envs.goals import (
     run_program,
     save_goal_sheet,
 )
-from foldrl.success_calibration import calibrate_success
+from foldrl.evaluation.success_calibration import calibrate_success
 
 
 def test_library_has_the_paper_goals_and_test_time_goals():

@@ -12,7 +12,7 @@ from torchrl.envs.utils import check_env_specs
 
 from envs import make_env
 from envs.hardware.client import FoldServerClient, FoldServerError
-from foldrl.dataset import FoldDataset
+from foldrl.data.dataset import FoldDataset
 
 RES = 64
 SIM = ["--driver=sim", "--sim_backend=sapien", f"--resolution={RES}"]

@@ -11,7 +11,7 @@ from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, ResetMode, fold_action, make_env
 from envs.ideal import IdealFoldEnv
-from foldrl.policies import RandomFoldPolicy
+from foldrl.agent.policies import RandomFoldPolicy
 
 
 def step(env, td, x, y, angle, distance):

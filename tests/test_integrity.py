@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from foldrl.checkpoints import CheckpointError, load_checkpoint
-from foldrl.collection import collect
+from foldrl.agent.checkpoints import CheckpointError, load_checkpoint
 from foldrl.config import parse_config
-from foldrl.dataset import DatasetDamagedError, FoldDataset
+from foldrl.data.collection import collect
+from foldrl.data.dataset import DatasetDamagedError, FoldDataset
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -6,17 +6,17 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import HardUpdate
 
-from foldrl.action_grid import TRAIN_GRID
-from foldrl.checkpoints import CheckpointError
-from foldrl.collection import collect
+from foldrl.agent.action_grid import TRAIN_GRID
+from foldrl.agent.checkpoints import CheckpointError
+from foldrl.agent.models import FoldFCN
+from foldrl.agent.objectives import FoldDQNLoss
+from foldrl.agent.qfunction import PixelQ, observation_input
+from foldrl.agent.relabel import HindsightGoals, RandomRigidShift
+from foldrl.agent.training import TrainConfig, load_q, train
 from foldrl.config import parse_config
-from foldrl.dataset import FoldDataset
-from foldrl.models import FoldFCN
-from foldrl.objectives import FoldDQNLoss
-from foldrl.qfunction import PixelQ, observation_input
-from foldrl.relabel import HindsightGoals, RandomRigidShift
+from foldrl.data.collection import collect
+from foldrl.data.dataset import FoldDataset
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
-from foldrl.training import TrainConfig, load_q, train
 
 os.environ["WANDB_MODE"] = "disabled"
 
@@ -125,7 +125,7 @@ def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_va
     pixels and the taken pixel of Q(s, .) - Q(s, a_taken)), checked by a plain loop over the full maps
     (with 23 other bins: over every bin of the 8x3 grid);
     the TD part stays the paper's loss; a negative weight is refused."""
-    from foldrl.training import build_q
+    from foldrl.agent.training import build_q
 
     torch.manual_seed(5)
     q = build_q(method, TRAIN_GRID, 32, fast=False)

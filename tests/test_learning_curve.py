@@ -7,12 +7,12 @@ from pathlib import Path
 import cv2
 import pytest
 
-from foldrl.collection import collect
+from foldrl.agent.training import TrainConfig, load_q, train
 from foldrl.config import parse_config
-from foldrl.learning_curve import CurveConfig, run_learning_curve, snapshot_steps
-from foldrl.pipeline import EvalConfig
+from foldrl.data.collection import collect
+from foldrl.evaluation.learning_curve import CurveConfig, run_learning_curve, snapshot_steps
+from foldrl.experiments.pipeline import EvalConfig
 from foldrl.settings import COLLECT_PRESETS, CollectConfig, EnvConfig
-from foldrl.training import TrainConfig, load_q, train
 
 os.environ["WANDB_MODE"] = "disabled"
 

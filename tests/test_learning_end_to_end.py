@@ -7,7 +7,7 @@ clear margin. The numbers are measured and printed, not fixed: the assertion is 
 import os
 
 from foldrl.config import parse_config
-from foldrl.pipeline import PIPELINE_PRESETS, PipelineConfig, run_pipeline
+from foldrl.experiments.pipeline import PIPELINE_PRESETS, PipelineConfig, run_pipeline
 
 os.environ["WANDB_MODE"] = "disabled"
 

@@ -15,8 +15,8 @@ import torch
 from envs import ResetMode, make_env, reset_request
 from envs.goals import Fold
 from envs.newton_cloth import ClothConfig
-from foldrl.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
-from foldrl.evaluation import OracleProgramPolicy, evaluate_policy, results_table, snap_fold
+from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
+from foldrl.evaluation.protocol import OracleProgramPolicy, evaluate_policy, results_table, snap_fold
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, WANDB_MODE="disabled", PYTHONUNBUFFERED="1")
@@ -171,9 +171,9 @@ def test_the_main_job_starts_from_the_committed_dataset_without_touching_it():
     collected, appended or rewritten, byte for byte."""
     import hashlib
 
-    from foldrl.collection import collect
     from foldrl.config import parse_config
-    from foldrl.pipeline import PIPELINE_PRESETS, PipelineConfig
+    from foldrl.data.collection import collect
+    from foldrl.experiments.pipeline import PIPELINE_PRESETS, PipelineConfig
 
     cfg = parse_config(PipelineConfig(), ["--preset=sapien", "--collect.progress=false"], PIPELINE_PRESETS)
     folder = ROOT / cfg.collect.out

@@ -6,10 +6,10 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 
 from envs import FoldStatus, ResetMode
-from foldrl.action_grid import TEST_GRID, TRAIN_GRID
-from foldrl.models import FCNLayers, FoldFCN
-from foldrl.policies import GreedyFoldPolicy
-from foldrl.qfunction import PixelQ, argmax_bins, observation_input
+from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID
+from foldrl.agent.models import FCNLayers, FoldFCN
+from foldrl.agent.policies import GreedyFoldPolicy
+from foldrl.agent.qfunction import PixelQ, argmax_bins, observation_input
 
 torch.manual_seed(0)
 

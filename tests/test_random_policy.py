@@ -4,8 +4,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from foldrl.action_grid import ActionGrid
-from foldrl.policies import RandomFoldPolicy
+from foldrl.agent.action_grid import ActionGrid
+from foldrl.agent.policies import RandomFoldPolicy
 
 
 def _mask(h=40, w=40, box=(5, 35, 5, 35)):

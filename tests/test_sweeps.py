@@ -14,7 +14,14 @@ import pytest
 import yaml
 from helpers import ROOT
 
-from foldrl.sweep_runner import command_line, expected_grid, load_sweep, read_results, run_id, validate_sweep
+from foldrl.experiments.sweep_runner import (
+    command_line,
+    expected_grid,
+    load_sweep,
+    read_results,
+    run_id,
+    validate_sweep,
+)
 
 SWEEPS = sorted((ROOT / "sweeps").glob("*.yaml"))
 
@@ -26,7 +33,7 @@ def test_every_sweep_yaml_validates_against_the_wandb_schema(path):
     assert config["metric"]["name"] == "success_rate"  # what recipes/experiment.py logs
     assert config["program"] == "recipes/experiment.py" and "${args}" in config["command"]
     # every parameter names a real setting of the program
-    from foldrl.experiment import ExperimentConfig, flat_config
+    from foldrl.experiments.experiment import ExperimentConfig, flat_config
 
     known = flat_config(ExperimentConfig())
     assert set(config["parameters"]) <= set(known), set(config["parameters"]) - set(known)

@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, Fold, fold_to_action, get_goal, make_goal, place_program
 from envs.pictures import draw_fold_arrow, upscale
-from foldrl.action_grid import ActionGrid, GridGeometry
+from foldrl.agent.action_grid import ActionGrid, GridGeometry
 from foldrl.interrupts import StepBoundary
 
 __all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "TrialJournal", "goal_images", "evaluate_policy",

@@ -45,7 +45,7 @@ def _cpu_model() -> str:
 
 
 def _time_forward(fast: bool, repeats: int = 3) -> float:
-    from foldrl.models import FCNLayers
+    from foldrl.agent.models import FCNLayers
 
     torch.manual_seed(0)
     net = FCNLayers().eval()

@@ -3,10 +3,10 @@
 ``PixelQ`` is a TensorDict module: from ``pixels``, ``goal_pixels`` and ``fabric_mask`` it writes the
 Q-maps of every bin, ``("q_maps", "scale_<j>")`` ``[..., n_rot, S_j, S_j]``, and which of their
 pixels are valid picks, ``("pick_valid", "scale_<j>")``. It runs its network (the
-:class:`~foldrl.models.FoldFCN` TensorDict module, ``q_input`` -> ``q_heatmaps``) per bin:
+:class:`~foldrl.agent.models.FoldFCN` TensorDict module, ``q_input`` -> ``q_heatmaps``) per bin:
 
 * **scaled** (the paper's method): for bin (rotation i, scale j) the input is rotated and scaled
-  into its canvas (:class:`~foldrl.action_grid.GridGeometry`) and the network's single heatmap
+  into its canvas (:class:`~foldrl.agent.action_grid.GridGeometry`) and the network's single heatmap
   scores "fold this pixel one unit to the right". Any grid works at test time without retraining.
 * **no-scale** (the ablation): the input is only rotated; the network outputs one heatmap per
   distance. It can only be evaluated at the distances it was trained with.
@@ -26,8 +26,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from foldrl.action_grid import ActionGrid, GridGeometry
-from foldrl.models import FoldFCN
+from foldrl.agent.action_grid import ActionGrid, GridGeometry
+from foldrl.agent.models import FoldFCN
 
 __all__ = ["PixelQ", "Greedy", "argmax_bins", "observation_input"]
 

@@ -30,7 +30,7 @@ from tensordict.nn import TensorDictParams
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from foldrl.qfunction import PixelQ, observation_input
+from foldrl.agent.qfunction import PixelQ, observation_input
 
 __all__ = ["FoldDQNLoss"]
 

@@ -1,4 +1,4 @@
-"""Random data collection into a :class:`~foldrl.dataset.FoldDataset`, resumable.
+"""Random data collection into a :class:`~foldrl.data.dataset.FoldDataset`, resumable.
 
 The env soft-resets every ``soft_reset_every`` folds (its ``max_folds`` truncation, with
 ``default_reset=SOFT``) and a TorchRL ``Collector`` drives the random policy; each batch of
@@ -27,8 +27,8 @@ from tqdm.auto import tqdm
 from envs.camera import CameraModel
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.config import check_output_folder
-from foldrl.dataset import FoldDataset, describe_differences
-from foldrl.policies import RandomFoldPolicy
+from foldrl.data.dataset import FoldDataset, describe_differences
+from foldrl.agent.policies import RandomFoldPolicy
 from foldrl.settings import CollectConfig
 
 __all__ = ["collect", "CollectResult", "save_transition_sheet"]

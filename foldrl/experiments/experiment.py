@@ -31,10 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-from foldrl.collection import collect
+from foldrl.agent.training import METHODS as LEARNED_METHODS
+from foldrl.agent.training import TrainConfig, load_q, train
 from foldrl.config import apply_overrides, check_output_folder, config_to_dict, flat_config
-from foldrl.evaluation import pad_iou_curves
-from foldrl.pipeline import (
+from foldrl.data.collection import collect
+from foldrl.evaluation.protocol import pad_iou_curves
+from foldrl.experiments.pipeline import (
     BASELINES,
     baseline_policies,
     eval_env,
@@ -44,12 +46,10 @@ from foldrl.pipeline import (
 )
 from foldrl.run_logger import check_logger, make_logger, wandb_run
 from foldrl.settings import PRESET_HELP, PRESETS, ExperimentConfig
-from foldrl.training import METHODS as LEARNED_METHODS
-from foldrl.training import TrainConfig, load_q, train
 
 __all__ = ["ExperimentConfig", "run_experiment", "METHODS", "flat_config", "EXPERIMENT_PRESETS", "EXPERIMENT_PRESET_HELP"]
 
-METHODS = (*LEARNED_METHODS, *BASELINES)  # the learned methods (foldrl.training), then the baselines
+METHODS = (*LEARNED_METHODS, *BASELINES)  # the learned methods (foldrl.agent.training), then the baselines
 
 
 EXPERIMENT_PRESETS, EXPERIMENT_PRESET_HELP = PRESETS, PRESET_HELP  # the one preset table (foldrl.settings)

@@ -1,6 +1,6 @@
 """The whole experiment: collect (or resume) the random dataset, train (or resume), evaluate, report.
 
-Evaluated under one protocol (:mod:`foldrl.evaluation`): the trained policy on the training grid,
+Evaluated under one protocol (:mod:`foldrl.evaluation.protocol`): the trained policy on the training grid,
 the scaled policy also on the finer test-time grid (16 rotations x 5 scales, no retraining), the
 other method trained on the same dataset (the no-scale ablation beside the scaled method), the
 random data-collection policy, the oracle that replays each goal's program (upper bound), and the
@@ -24,10 +24,13 @@ import numpy as np
 from envs import ResetMode, reset_request
 from envs.goals import GOALS
 from envs.pictures import upscale
-from foldrl.action_grid import TEST_GRID
-from foldrl.collection import collect
+from foldrl.agent.action_grid import TEST_GRID
+from foldrl.agent.policies import GreedyFoldPolicy, RandomFoldPolicy
+from foldrl.agent.qfunction import PixelQ
+from foldrl.agent.training import TrainConfig, check_train_config, load_q, train
 from foldrl.config import check_output_folder, config_to_dict
-from foldrl.evaluation import (
+from foldrl.data.collection import collect
+from foldrl.evaluation.protocol import (
     GoalEvaluation,
     OracleProgramPolicy,
     TrialJournal,
@@ -37,11 +40,8 @@ from foldrl.evaluation import (
     policy_fingerprint,
     results_table,
 )
-from foldrl.policies import GreedyFoldPolicy, RandomFoldPolicy
-from foldrl.qfunction import PixelQ
-from foldrl.reporting import plot_iou_curves, save_heatmap_figure, save_rollout_gif
+from foldrl.evaluation.reporting import plot_iou_curves, save_heatmap_figure, save_rollout_gif
 from foldrl.settings import BASELINES, PRESET_HELP, PRESETS, EvalConfig, PipelineConfig
-from foldrl.training import TrainConfig, check_train_config, load_q, train
 
 __all__ = [
     "BASELINES", "EvalConfig", "check_eval", "PipelineConfig", "PIPELINE_PRESETS", "baseline_policies", "greedy_policy", "eval_env", "evaluate_methods",

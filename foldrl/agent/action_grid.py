@@ -84,7 +84,7 @@ class GridGeometry:
         """Side of the canvas of scale ``j``: the scaled image's diagonal, so that every original pixel
         lands inside the canvas at every rotation (corners included; as Zeng et al. pad before rotating),
         rounded up to a multiple of 8, the network's stride, so that its heatmaps align with the canvas
-        pixel for pixel (:class:`~foldrl.models.FCNLayers`)."""
+        pixel for pixel (:class:`~foldrl.agent.models.FCNLayers`)."""
         return 8 * math.ceil(self.beta(j) * self.resolution * math.sqrt(2) / 8)
 
     def beta(self, j: int) -> float:

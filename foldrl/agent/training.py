@@ -29,17 +29,17 @@ import torch
 from torchrl.objectives import HardUpdate
 from tqdm.auto import tqdm
 
-from foldrl.action_grid import ActionGrid
-from foldrl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
-from foldrl.compute import COMPUTE_CHOICES, ComputePath, choose_compute
+from foldrl.agent.action_grid import ActionGrid
+from foldrl.agent.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
+from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, choose_compute
+from foldrl.agent.models import FoldFCN
+from foldrl.agent.objectives import FoldDQNLoss
+from foldrl.agent.qfunction import PixelQ
+from foldrl.agent.relabel import HindsightGoals, RandomRigidShift
 from foldrl.config import check_output_folder, config_to_dict
-from foldrl.dataset import DAMAGED_CHOICES, FoldDataset
+from foldrl.data.dataset import DAMAGED_CHOICES, FoldDataset
+from foldrl.evaluation.reporting import plot_loss_curve
 from foldrl.interrupts import StepBoundary
-from foldrl.models import FoldFCN
-from foldrl.objectives import FoldDQNLoss
-from foldrl.qfunction import PixelQ
-from foldrl.relabel import HindsightGoals, RandomRigidShift
-from foldrl.reporting import plot_loss_curve
 from foldrl.run_logger import check_logger, make_logger
 from foldrl.settings import TrainConfig
 
@@ -67,7 +67,7 @@ def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -
 
 def load_q(checkpoint: str | Path, compute: str = "auto") -> PixelQ:
     """The trained online Q of a checkpoint (its grid and resolution are stored with it), run on the
-    compute path ``compute`` (:func:`~foldrl.compute.choose_compute`)."""
+    compute path ``compute`` (:func:`~foldrl.agent.compute.choose_compute`)."""
     state = load_checkpoint(checkpoint)
     meta = state["meta"]
     fast = choose_compute(compute).fast

@@ -32,14 +32,14 @@ import torch
 from envs import ResetMode, reset_request
 from envs.goals import PAPER_GOALS, get_goal
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
-from foldrl.checkpoints import load_checkpoint
+from foldrl.agent.checkpoints import load_checkpoint
+from foldrl.agent.policies import GreedyFoldPolicy
+from foldrl.agent.qfunction import PixelQ
+from foldrl.agent.training import load_q
 from foldrl.config import check_output_folder, config_to_dict
-from foldrl.evaluation import GoalEvaluation, OracleProgramPolicy, goal_images
-from foldrl.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
-from foldrl.policies import GreedyFoldPolicy
-from foldrl.qfunction import PixelQ
+from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
+from foldrl.experiments.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
 from foldrl.settings import CurveConfig
-from foldrl.training import load_q
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
 
@@ -59,7 +59,7 @@ def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dic
     """Where ``q`` ranks the grid oracle's first fold of ``goal`` on the exact flat start: its Q, the
     greedy Q, and the fraction of valid (bin, pixel) choices valued above it; and a picture row: the
     start with the oracle's fold, Q over the oracle's bin, Q over the greedy bin with its fold, the goal."""
-    from foldrl.reporting import heatmap_overlay
+    from foldrl.evaluation.reporting import heatmap_overlay
 
     td = env.reset(reset_request(ResetMode.FLAT, goal_pixels))
     oracle = OracleProgramPolicy(env, goal, q.grid)(td.clone())["action"]
@@ -98,8 +98,8 @@ def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: 
     least its reached-goal greedy Q; and how often the greedy fold for the goal the taken fold made is
     that fold: the same bin (``greedy_taken_bin``), and also a pick within ``near_px`` image pixels
     (``greedy_taken_fold``, hindsight accuracy on the training data)."""
-    from foldrl.dataset import FoldDataset
-    from foldrl.qfunction import observation_input
+    from foldrl.agent.qfunction import observation_input
+    from foldrl.data.dataset import FoldDataset
 
     dataset = FoldDataset.open(dataset_path)
     usable = dataset.usable()

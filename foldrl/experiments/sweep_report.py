@@ -168,7 +168,7 @@ def _plot_iou(records: list[dict], varied: set[str], path: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from foldrl.evaluation import pad_iou_curves
+    from foldrl.evaluation.protocol import pad_iou_curves
 
     curves = defaultdict(list)
     for r in records:

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, make_goal, run_program
-from foldrl.policies import RandomFoldPolicy
+from foldrl.agent.policies import RandomFoldPolicy
 
 __all__ = ["GoalCalibration", "CalibrationReport", "calibrate_success"]
 

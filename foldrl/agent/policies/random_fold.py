@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from foldrl.action_grid import ActionGrid
+from foldrl.agent.action_grid import ActionGrid
 from foldrl.settings import CENTRE_BIAS
 
 __all__ = ["RandomFoldPolicy"]

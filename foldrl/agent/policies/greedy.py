@@ -1,4 +1,4 @@
-"""The greedy fold policy: argmax of a :class:`~foldrl.qfunction.PixelQ` over the action grid.
+"""The greedy fold policy: argmax of a :class:`~foldrl.agent.qfunction.PixelQ` over the action grid.
 
 Reads ``pixels``, ``fabric_mask`` and ``goal_pixels``; runs the Q module on them (its per-bin
 Q-maps stay out of the env's tensordict); writes the physical ``action`` for the env,
@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from foldrl.qfunction import PixelQ
+from foldrl.agent.qfunction import PixelQ
 
 __all__ = ["GreedyFoldPolicy"]
 

@@ -7,14 +7,14 @@ minimal one). The strides make the output exactly as large as an input whose sid
 of 8, and heatmap pixel k then reads the features of input pixel k. Other inputs are padded at the
 bottom and right (edge pixels repeated) to the next multiple of 8 and the heatmaps cropped back:
 resizing them instead would stretch each map against the image by up to 8/S, a position-dependent
-offset that convolutions cannot learn. :class:`~foldrl.action_grid.GridGeometry` makes every canvas
+offset that convolutions cannot learn. :class:`~foldrl.agent.action_grid.GridGeometry` makes every canvas
 a multiple of 8, so no padding happens there.
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
 
 ``FoldFCN`` is a ``tensordict.nn.TensorDictModule`` around the convolutions (:class:`FCNLayers`): it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
 goal channels in the canvas frame of one rotation/scale bin) and writes ``"q_heatmaps"``
 (``[B, out_channels, H, W]``), so it composes with ``TensorDictSequential`` and TorchRL's
-functional calls. :class:`~foldrl.qfunction.PixelQ` runs it over the bins of an action grid.
+functional calls. :class:`~foldrl.agent.qfunction.PixelQ` runs it over the bins of an action grid.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from foldrl.evaluation import GoalEvaluation, pad_iou_curves  # noqa: E402
+from foldrl.evaluation.protocol import GoalEvaluation, pad_iou_curves  # noqa: E402
 
 __all__ = ["plot_iou_curves", "save_rollout_gif", "heatmap_overlay", "save_heatmap_figure", "plot_loss_curve"]
 

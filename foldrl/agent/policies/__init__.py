@@ -1,6 +1,6 @@
 """Policies: modules that read fold-env observations and write the physical fold ``action``."""
 
-from foldrl.policies.greedy import GreedyFoldPolicy
-from foldrl.policies.random_fold import RandomFoldPolicy
+from foldrl.agent.policies.greedy import GreedyFoldPolicy
+from foldrl.agent.policies.random_fold import RandomFoldPolicy
 
 __all__ = ["GreedyFoldPolicy", "RandomFoldPolicy"]

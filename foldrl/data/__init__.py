@@ -1,0 +1,1 @@
+"""Random-fold collection and the on-disk dataset it writes."""

@@ -1,0 +1,1 @@
+"""Runs that chain the stages: the pipeline, the single-method experiment, local sweeps and their reports."""
