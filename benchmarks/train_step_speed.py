@@ -1,12 +1,17 @@
 """Training throughput of the scaled FCN-DQN step: eager fp32 against channels_last + bf16 autocast,
 side by side at 64, 100 and 200 px, and the achieved GFLOP/s against this machine's measured conv peak;
-then the step as training runs it: the compute path ``choose_compute("auto")`` picks here, on a batch
-whose samples are half terminal (as hindsight relabelling with ratio 0.5 makes them), against the
-reference (eager fp32, every sample bootstrapped).
+then the step as training runs it: the compute path ``choose_compute("auto")`` picks here, canvases
+cropped to the fabric's window (``PixelQ(crop=True)``), on a batch whose samples are half terminal
+(as hindsight relabelling with ratio 0.5 makes them), against the reference (eager fp32, whole
+canvases, every sample bootstrapped), with the crop's share alone beside it. ``--states=physical``
+takes the batch from the committed physical dataset (``datasets/random_sapien_64px_300``, mostly
+piles after soft resets; resized to each resolution), ``analytic`` (the default) from random folds
+of the analytic env.
 
     python benchmarks/train_step_speed.py            # 64, 100, 200 px
     python benchmarks/train_step_speed.py --res 64   # one size
     python benchmarks/train_step_speed.py --res 64 --no-bf16   # skip the bf16 column (slow on AVX2-only CPUs)
+    python benchmarks/train_step_speed.py --states physical --no-bf16
 
 One step = batch 10: Q at the taken pixel (forward + backward at each sample's own scale) and the
 double-DQN target (online argmax over 8 rotations x 3 scales of every next state, target value at
@@ -19,6 +24,7 @@ import argparse
 import time
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 
 from envs import ResetMode, make_env
@@ -28,6 +34,9 @@ from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.policies import RandomFoldPolicy
 from foldrl.agent.qfunction import PixelQ
+from foldrl.data.dataset import FoldDataset
+
+PHYSICAL_DATASET = "datasets/random_sapien_64px_300"
 
 
 def fcn_macs(size: int, out_channels: int = 1) -> int:
@@ -52,21 +61,48 @@ def step_gflop(geo, scales_taken: list[int]) -> float:
     return 2 * (taken + target) / 1e9
 
 
-def batch_for(resolution: int, terminal: int = 0) -> TensorDict:
-    env = make_env("ideal", resolution=resolution, seed=0, default_reset=ResetMode.SOFT, max_folds=5)
-    rollout = env.rollout(10, RandomFoldPolicy(seed=0), break_when_any_done=False)
-    rollout.set("goal_pixels", rollout["next", "pixels"])
-    rollout.set(("next", "goal_pixels"), rollout["next", "pixels"])
-    rollout.set(("next", "reward"), torch.ones(10, 1))
+def batch_for(resolution: int, terminal: int = 0, states: str = "analytic") -> TensorDict:
+    """Ten transitions relabelled with the next observation as goal (reward 1), the first ``terminal``
+    of them terminal (they skip the greedy search over the next state)."""
+    if states == "physical":
+        batch = physical_transitions(resolution)
+    else:
+        env = make_env("ideal", resolution=resolution, seed=0, default_reset=ResetMode.SOFT, max_folds=5)
+        batch = env.rollout(10, RandomFoldPolicy(seed=0), break_when_any_done=False)
+    batch.set("goal_pixels", batch["next", "pixels"])
+    batch.set(("next", "goal_pixels"), batch["next", "pixels"])
+    batch.set(("next", "reward"), torch.ones(10, 1))
     done = torch.zeros(10, 1, dtype=torch.bool)
-    done[:terminal] = True  # terminal samples skip the greedy search over the next state
-    rollout.set(("next", "terminated"), done)
-    return rollout
+    done[:terminal] = True
+    batch.set(("next", "terminated"), done)
+    return batch
 
 
-def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int) -> float:
+def physical_transitions(resolution: int) -> TensorDict:
+    """Ten transitions of the committed physical dataset (every 30th), images and picks resized from
+    64 px to ``resolution`` (the fabric's extent in the image is what the crop depends on)."""
+    data = FoldDataset.open(PHYSICAL_DATASET)
+    td = data[torch.arange(0, 300, 30)]
+    k = resolution / td["pixels"].shape[-2]
+
+    def image(u8):
+        x = u8.permute(0, 3, 1, 2).float()
+        return F.interpolate(x, size=(resolution, resolution), mode="bilinear", align_corners=False).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
+
+    def mask(m):
+        return F.interpolate(m[:, None].float(), size=(resolution, resolution), mode="nearest")[:, 0] > 0.5
+
+    action = td["action"].clone()
+    action[:, :2] = (action[:, :2] + 0.5) * k - 0.5  # pixel centres
+    return TensorDict({
+        "pixels": image(td["pixels"]), "fabric_mask": mask(td["fabric_mask"]), "action": action,
+        "next": {"pixels": image(td["next", "pixels"]), "fabric_mask": mask(td["next", "fabric_mask"])},
+    }, batch_size=[10])
+
+
+def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int, crop: bool = False) -> float:
     torch.manual_seed(0)
-    loss = FoldDQNLoss(PixelQ(FoldFCN(), TRAIN_GRID, resolution, fast=fast))
+    loss = FoldDQNLoss(PixelQ(FoldFCN(), TRAIN_GRID, resolution, fast=fast, crop=crop))
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
 
     def one():
@@ -101,17 +137,19 @@ def main() -> None:
     parser.add_argument("--res", type=int, nargs="*", default=[64, 100, 200])
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--no-bf16", dest="bf16", action="store_false", help="skip the bf16 column")
+    parser.add_argument("--states", choices=("analytic", "physical"), default="analytic",
+                        help="where the batch's states come from (physical: the committed 64 px dataset, resized)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     peak32, peak16 = conv_peak(False), conv_peak(True)
     print(f"measured 3x3 conv peak: {peak32:.0f} GFLOP/s fp32, {peak16:.0f} GFLOP/s bf16 channels_last\n")
     path = choose_compute("auto")
-    print(f"compute path chosen here: {path.name} ({path.reason})\n")
+    print(f"compute path chosen here: {path.name} ({path.reason}); states: {args.states}\n")
     print("| px | eager fp32 s/step | channels_last+bf16 s/step | speed-up | GFLOP/step | fp32 GFLOP/s (% peak) | bf16 GFLOP/s (% peak) |")
     print("|---|---|---|---|---|---|---|")
     rows = []
     for res in args.res:
-        batch = batch_for(res)
+        batch = batch_for(res, states=args.states)
         geo = PixelQ(FoldFCN(), TRAIN_GRID, res).geometry
         _, scales, *_ = geo.bins_of(batch["action"])
         gflop = step_gflop(geo, scales.tolist())
@@ -122,11 +160,14 @@ def main() -> None:
             f"| {gflop / fast:.0f} ({gflop / fast / peak16:.0%}) |",
             flush=True,
         )
-        rows.append((res, slow, time_steps(res, path.fast, batch_for(res, terminal=5), args.steps)))
-    print(f"\n| px | reference: fp32, all 10 bootstrapped, s/step | as trained: {path.name}, 5 of 10 terminal, s/step | speed-up |")
-    print("|---|---|---|---|")
-    for res, ref, now in rows:
-        print(f"| {res} | {ref:.2f} | {now:.2f} | {ref / now:.2f}x |")
+        cropped = time_steps(res, False, batch, args.steps, crop=True)
+        half = batch_for(res, terminal=5, states=args.states)
+        rows.append((res, slow, cropped, time_steps(res, path.fast, half, args.steps, crop=True)))
+    print(f"\n| px | reference: fp32, whole canvases, all 10 bootstrapped, s/step | fp32, cropped, all bootstrapped | crop speed-up "
+          f"| as trained: {path.name}, cropped, 5 of 10 terminal | speed-up |")
+    print("|---|---|---|---|---|---|")
+    for res, ref, cropped, now in rows:
+        print(f"| {res} | {ref:.2f} | {cropped:.2f} | {ref / cropped:.2f}x | {now:.2f} | {ref / now:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -22,9 +22,9 @@ def test_fcn_keeps_the_input_resolution(size):
     assert sum(p.numel() for p in net.parameters()) == (6 * 32 * 25 + 32) + 3 * (32 * 32 * 25 + 32) + 2 * (32 * 32 * 9 + 32) + (32 * 3 + 3)
 
 
-# An output pixel of the FCN reads input pixels up to 44 px away (measured: one input pixel changes
-# outputs from 37 px before it to 44 px after it); comparisons keep this far from every edge.
-_REACH = 48
+# An output pixel of the FCN reads input pixels up to 50 px away (FCNLayers.receptive_field, checked
+# below); comparisons keep this far from every edge, rounded up to the stride.
+_REACH = 56
 
 
 @pytest.mark.parametrize("size", [184, 187])
@@ -196,3 +196,115 @@ def test_the_fcn_and_the_q_are_tensordict_modules():
     best = argmax_bins(*q.read_maps(out))
     assert torch.equal(acted["rotation_index"].reshape(-1), best.rot) and torch.equal(acted["scale_index"].reshape(-1), best.scale)
     assert "q_maps" not in acted.keys() and acted["action"].shape == (2, 3, 4)
+
+
+# ---- canvases cropped to the fabric's window (PixelQ(crop=True)) ----------------------------------
+
+
+def test_the_receptive_field_is_what_the_windows_assume():
+    """Heatmap pixel k reads input pixels k-50 .. k+43 at worst over the 8 stride phases: measured
+    structurally (positive weights, so no ReLU hides a dependence) and equal to the constant the
+    crop windows use."""
+    torch.manual_seed(0)
+    net = FCNLayers().double()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.abs_().add_(0.01)
+    before = after = 0
+    for k in range(96, 104):
+        x = torch.rand(1, 6, 200, 200, dtype=torch.float64, requires_grad=True)
+        net(x)[0, 0, k, k].backward()
+        read = (x.grad[0].abs().sum((0, 2)) > 0).nonzero().reshape(-1)
+        before, after = max(before, k - int(read.min())), max(after, int(read.max()) - k)
+    assert (before, after) == FCNLayers.receptive_field
+
+
+def test_canvas_windows_hold_every_needed_pixel_with_its_context():
+    from foldrl.agent.qfunction import CanvasWindow
+
+    need = torch.zeros(4, 184, 184, dtype=torch.bool)
+    need[0, 60:70, 80:100] = True  # a pile in the middle
+    need[1, 0:5, 170:184] = True  # at the canvas's corner: the window is cut by the edge
+    need[2, 90, 91] = True  # one pixel (the loss's taken pick)
+    before, after = FCNLayers.receptive_field
+    windows = CanvasWindow.cover(need)
+    covered = sorted(int(i) for w in windows for i in w.items)
+    assert covered == [0, 1, 2]  # canvas 3 needs nothing and gets no window
+    for w in windows:
+        assert w.height % 32 == 0 or w.height == 184
+        assert w.width % 32 == 0 or w.width == 184
+        for k, n in enumerate(w.items.tolist()):
+            r0, c0 = int(w.rows[k]), int(w.cols[k])
+            assert r0 % 8 == 0 and c0 % 8 == 0 and r0 + w.height <= 184 and c0 + w.width <= 184
+            rows, cols = need[n].any(1).nonzero().reshape(-1), need[n].any(0).nonzero().reshape(-1)
+            assert r0 == 0 or r0 <= int(rows.min()) - before
+            assert c0 == 0 or c0 <= int(cols.min()) - before
+            assert r0 + w.height == 184 or r0 + w.height > int(rows.max()) + after
+            assert c0 + w.width == 184 or c0 + w.width > int(cols.max()) + after
+    assert sum(w.height * w.width * len(w.items) for w in windows) < 3 * 184 * 184 / 2
+    with pytest.raises(ValueError, match="multiple of 8"):
+        CanvasWindow.cover(torch.ones(1, 100, 100, dtype=torch.bool))
+
+
+def _physical_states(n: int = 10):
+    """Real physical states: every 30th transition of the committed 64 px dataset (piles and flat towels)."""
+    from helpers import ROOT
+
+    from foldrl.data.dataset import FoldDataset
+
+    return FoldDataset.open(ROOT / "datasets" / "random_sapien_64px_300")[torch.arange(0, 30 * n, 30)]
+
+
+@pytest.mark.parametrize("scaled,grid", [(True, TRAIN_GRID), (True, TEST_GRID), (False, TRAIN_GRID)])
+def test_cropped_maps_equal_whole_maps_at_every_pick(scaled, grid):
+    """On real physical states the cropped Q-maps equal the whole ones at every valid pick (to fp32
+    rounding), the greedy choices are the same, and the crop leaves part of the maps uncomputed."""
+    torch.manual_seed(2)
+    td = _physical_states()
+    net = FoldFCN(out_channels=1 if scaled else len(grid.scales)).eval()
+    q = PixelQ(net, grid, 64, scaled=scaled)
+    assert q.crop
+    x, mask = observation_input(td["pixels"], td["next", "pixels"]), td["fabric_mask"]
+    with torch.no_grad():
+        whole, valid = q.all_maps(x, mask, crop=False)
+        cropped, valid_c = q.all_maps(x, mask)
+    skipped = 0
+    for w, c, v, vc in zip(whole, cropped, valid, valid_c):
+        assert torch.equal(v, vc)
+        torch.testing.assert_close(c[v], w[v], rtol=1e-5, atol=1e-6)
+        assert not torch.isnan(w).any()
+        skipped += int(torch.isnan(c).sum())
+    if scaled:
+        assert skipped > 0  # the largest canvases of the piles are cropped
+    a, b = argmax_bins(whole, valid), argmax_bins(cropped, valid_c)
+    for key in ("rot", "scale", "row", "col"):
+        assert torch.equal(getattr(a, key), getattr(b, key)), key
+
+
+@pytest.mark.parametrize("cql_weight", [0.0, 0.3])
+def test_cropped_loss_equals_the_whole_canvas_loss(cql_weight):
+    """The DQN loss on a fixed batch of physical transitions (half terminal): loss, targets, the taken
+    Q, the CQL gap and every gradient are those of whole canvases."""
+    from foldrl.agent.objectives import FoldDQNLoss
+
+    td = _physical_states()
+    td.set("goal_pixels", td["next", "pixels"])
+    td.set(("next", "goal_pixels"), td["pixels"])  # the goal is not reached: non-terminal samples bootstrap
+    td.set(("next", "reward"), torch.zeros(10, 1))
+    td.set(("next", "terminated"), (torch.arange(10) % 2 == 0).reshape(10, 1))
+    results = []
+    for crop in (False, True):
+        torch.manual_seed(0)
+        loss = FoldDQNLoss(PixelQ(FoldFCN(), TRAIN_GRID, 64, crop=crop), cql_weight=cql_weight, cql_temperature=0.1,
+                           cql_other_bins=3)
+        torch.manual_seed(1)  # the CQL term's other bins
+        out = loss(td)
+        out["loss"].backward()
+        results.append((out.detach(), [p.grad.clone() for p in loss.parameters() if p.grad is not None]))
+    (whole, grads_w), (cropped, grads_c) = results
+    for key in ("loss", "td_loss", "target", "q_taken", "cql_gap"):
+        torch.testing.assert_close(cropped[key], whole[key], rtol=1e-5, atol=1e-6)
+    assert float(whole["target"]) != 0.0  # the bootstrapped targets were computed
+    assert len(grads_w) == len(grads_c) > 0
+    for gw, gc in zip(grads_w, grads_c):
+        torch.testing.assert_close(gc, gw, rtol=1e-4, atol=1e-6)

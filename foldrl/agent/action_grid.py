@@ -181,11 +181,17 @@ class GridGeometry:
             )
         return self._grids[key]
 
-    def warp(self, images: torch.Tensor, rot: torch.Tensor, scale: int, mode: str = "bilinear", padding: str = "border") -> torch.Tensor:
+    def warp(self, images: torch.Tensor, rot: torch.Tensor, scale: int, mode: str = "bilinear", padding: str = "border",
+             window=None) -> torch.Tensor:
         """Images ``[B, C, R, R]`` -> their bin-(rot[b], scale) canvases ``[B, C, S, S]``. Canvas pixels
         beyond the original image repeat its border (``padding="border"``, the table for observations)
-        or are zero (``padding="zeros"``, for masks)."""
-        grid = self.sampling_grid(scale)[torch.as_tensor(rot)].to(images.device, images.dtype)
+        or are zero (``padding="zeros"``, for masks). With ``window`` (a
+        :class:`~foldrl.agent.qfunction.CanvasWindow`) only each canvas's window is sampled:
+        ``[B, C, window.height, window.width]``."""
+        grid = self.sampling_grid(scale)[torch.as_tensor(rot)]
+        if window is not None:
+            grid = window.take(grid.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        grid = grid.to(images.device, images.dtype)
         return torch.nn.functional.grid_sample(images, grid, mode=mode, padding_mode=padding, align_corners=False)
 
     def unwarp(self, maps: torch.Tensor, rot: torch.Tensor, scale: int, fill: float = float("nan")) -> torch.Tensor:

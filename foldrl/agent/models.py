@@ -9,6 +9,10 @@ bottom and right (edge pixels repeated) to the next multiple of 8 and the heatma
 resizing them instead would stretch each map against the image by up to 8/S, a position-dependent
 offset that convolutions cannot learn. :class:`~foldrl.agent.action_grid.GridGeometry` makes every canvas
 a multiple of 8, so no padding happens there.
+Heatmap pixel k reads input pixels k-50 .. k+43 (:attr:`FCNLayers.receptive_field`, the worst case
+over the stride-8 phases): a window of the input whose origin lies on the stride-8 lattice gives
+the same heatmap at every pixel that far from the window's cut edges, which is what lets
+:class:`~foldrl.agent.qfunction.PixelQ` run the network on the fabric's part of a canvas only.
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
 
 ``FoldFCN`` is a ``tensordict.nn.TensorDictModule`` around the convolutions (:class:`FCNLayers`): it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
@@ -29,6 +33,9 @@ __all__ = ["FoldFCN", "FCNLayers"]
 
 class FCNLayers(nn.Module):
     """The convolutions on tensors: ``[B, in_channels, H, W]`` -> ``[B, out_channels, H, W]``."""
+
+    receptive_field = (50, 43)  # input pixels before / after heatmap pixel k that it reads (tests measure it)
+    stride = 8
 
     def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
         super().__init__()

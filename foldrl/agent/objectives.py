@@ -108,7 +108,8 @@ class FoldDQNLoss(LossModule):
             for k, b in enumerate(idx.tolist()):
                 candidates.setdefault(b, []).append(maps[k][valid[k]])
 
-        for j, idx, maps in q.maps_by_scale(x, rot, scale):
+        fabric = mask & contrast.reshape(-1, 1, 1)  # the contrasted samples' maps are read on the fabric
+        for j, idx, maps in q.maps_by_scale(x, rot, scale, pixel=(row, col), fabric=fabric):
             q_sa[idx] = maps[torch.arange(len(idx), device=x.device), row[idx], col[idx]]
             sel = contrast[idx].nonzero().reshape(-1)
             if len(sel):
@@ -122,7 +123,7 @@ class FoldDQNLoss(LossModule):
             other = other + (other >= taken_bin).long()
             samples = chosen[:, None].expand_as(other).reshape(-1)
             o_rot, o_scale = (other // n_scale).reshape(-1), (other % n_scale).reshape(-1)
-            for j, k, maps in q.maps_by_scale(x[samples], o_rot, o_scale):
+            for j, k, maps in q.maps_by_scale(x[samples], o_rot, o_scale, fabric=mask[samples]):
                 add(samples[k], o_rot[k], j, maps)
         t = self.cql_temperature
         for b, values in candidates.items():

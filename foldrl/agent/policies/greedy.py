@@ -33,7 +33,7 @@ class GreedyFoldPolicy(TensorDictModuleBase):
         batch = tensordict["pixels"].shape[:-3]
         mask_shape = tensordict["fabric_mask"].shape[-2:]
         with self.q.evaluating():
-            best, q_maps = self.q.greedy(tensordict)
+            best, q_maps = self.q.greedy(tensordict, crop=False if self.keep_heatmaps else None)
             action = self.q.geometry.action_of(best.rot, best.scale, best.row, best.col)
             tensordict.set("action", action.reshape(*batch, 4))
             tensordict.set("rotation_index", best.rot.reshape(*batch, 1))
