@@ -78,7 +78,8 @@ class CollectConfig:
     size: int = 300  # transitions (paper: 300, one hour on the real robot)
     out: str = ""  # dataset directory; default data/random_<backend>_<resolution>px
     seed: int = 0  # the random policy and the env
-    soft_reset_every: int = 5  # folds between soft resets
+    soft_reset_every: int = 5  # folds between resets
+    reset: str = "soft"  # the reset: soft (grasp the centre, lift, drop: the paper's) or flat_jittered (the evaluation's flat start)
     centre_bias: float = CENTRE_BIAS  # direction bias of the random policy toward the workspace centre
     workers: int = 1  # parallel envs (TorchRL ParallelEnv) when > 1
     sheet_transitions: int = 8  # transitions shown in <out>/transitions.png (0: no picture)
@@ -94,15 +95,19 @@ class CollectConfig:
         suffix = "" if (g.rotations, tuple(g.scales), g.unit_distance) == (paper.rotations, tuple(paper.scales), paper.unit_distance) else (
             f"_{g.rotations}x{'-'.join(f'{s:g}' for s in g.scales)}" + ("" if g.unit_distance == paper.unit_distance else f"_u{g.unit_distance:g}")
         )
+        if self.reset != "soft":
+            suffix += f"_{self.reset}"
         return f"data/random_{self.env.backend}_{self.env.resolution}px{suffix}"
 
     def dataset_settings(self) -> dict:
-        """What the dataset's contents depend on; a resumed run must match it exactly."""
+        """What the dataset's contents depend on; a resumed run must match it exactly. The reset is
+        named only when it is not the soft reset, so soft-reset datasets and the checkpoints trained
+        on them keep their recorded settings."""
         from foldrl.config import config_to_dict
 
         env = config_to_dict(self.env)
         env.pop("server")  # where the robot is reached does not change what it collects
-        return {
+        settings = {
             "env": env,
             "grid": config_to_dict(self.grid),
             "size": self.size,
@@ -111,6 +116,9 @@ class CollectConfig:
             "centre_bias": self.centre_bias,
             "policy": "random",
         }
+        if self.reset != "soft":
+            settings["reset"] = self.reset
+        return settings
 
 
 @dataclass

@@ -65,6 +65,27 @@ def test_collect_writes_a_complete_dataset(tmp_path):
     assert _row_hashes(FoldDataset.open(tmp_path / "ds")) == before
 
 
+def test_collection_with_the_flat_reset_starts_each_episode_flat(tmp_path):
+    """``--reset=flat_jittered`` starts every episode from the evaluation's jittered flat towel (soft
+    resets leave piles), records the reset in the settings (soft datasets' settings stay as they were),
+    and a resume asking for the other reset is refused; a bad reset is refused before any work."""
+    collect(_cfg(tmp_path / "soft", "--size=10", "--sheet_transitions=0", "--seed=1"))
+    collect(_cfg(tmp_path / "flat", "--size=10", "--sheet_transitions=0", "--seed=1", "--reset=flat_jittered"))
+    soft, flat = FoldDataset.open(tmp_path / "soft"), FoldDataset.open(tmp_path / "flat")
+    assert "reset" not in soft.metadata["settings"] and flat.metadata["settings"]["reset"] == "flat_jittered"
+    flat_area = 64 * 64 * (0.30 / 0.33) ** 2
+    starts = flat.storage[:10]["fabric_mask"][[0, 5]].flatten(1).sum(1).float() / flat_area
+    assert ((starts > 0.93) & (starts < 1.07)).all(), starts
+    assert not torch.equal(flat.storage[:10]["pixels"][0], flat.storage[:10]["pixels"][5])  # jittered apart
+    soft_starts = soft.storage[:10]["fabric_mask"][[0, 5]].flatten(1).sum(1).float() / flat_area
+    assert (soft_starts < 0.9).all(), soft_starts  # the soft reset's piles, for contrast
+    with pytest.raises(DatasetSettingsError, match="reset"):
+        collect(_cfg(tmp_path / "flat", "--size=10", "--seed=1"))
+    with pytest.raises(ValueError, match="collect.reset must be one of soft, flat_jittered, got 'flat'"):
+        collect(_cfg(tmp_path / "bad", "--size=10", "--reset=flat"))
+    assert not (tmp_path / "bad").exists()
+
+
 def test_refuses_other_settings_and_foreign_directories(tmp_path):
     collect(_cfg(tmp_path / "ds", "--size=5", "--sheet_transitions=0"))
     with pytest.raises(DatasetSettingsError, match=r"env\.resolution: dataset has 64, asked for 32"):

@@ -1,7 +1,8 @@
 """Random data collection into a :class:`~foldrl.data.dataset.FoldDataset`, resumable.
 
-The env soft-resets every ``soft_reset_every`` folds (its ``max_folds`` truncation, with
-``default_reset=SOFT``) and a TorchRL ``Collector`` drives the random policy; each batch of
+The env resets every ``soft_reset_every`` folds (its ``max_folds`` truncation, with
+``default_reset`` the config's ``reset``: the paper's soft reset, or the evaluation's jittered flat
+start for data from states like the goals' start) and a TorchRL ``Collector`` drives the random policy; each batch of
 transitions is committed to disk before the next fold. Interrupting (Ctrl-C, a kill, a crash)
 loses at most the fold in progress; running the same command again continues where it stopped.
 A resumed session draws fresh random numbers (seeded by the settings' seed and the number of
@@ -31,7 +32,9 @@ from foldrl.data.dataset import FoldDataset, describe_differences
 from foldrl.agent.policies import RandomFoldPolicy
 from foldrl.settings import CollectConfig
 
-__all__ = ["collect", "CollectResult", "save_transition_sheet"]
+__all__ = ["collect", "CollectResult", "save_transition_sheet", "COLLECT_RESETS"]
+
+COLLECT_RESETS = ("soft", "flat_jittered")  # the resets random collection may use
 
 
 @dataclass
@@ -50,7 +53,7 @@ def _session_seed(seed: int, done: int) -> int:
 def _make_env(cfg: CollectConfig, seed: int):
     from envs import ResetMode
 
-    return cfg.env.make(default_reset=ResetMode.SOFT, max_folds=cfg.soft_reset_every, seed=seed)
+    return cfg.env.make(default_reset=ResetMode.parse(cfg.reset), max_folds=cfg.soft_reset_every, seed=seed)
 
 
 def _on_disk(answer) -> dict:
@@ -96,6 +99,8 @@ def collect(cfg: CollectConfig) -> CollectResult:
         raise ValueError(
             f"size, soft_reset_every and workers must be >= 1, got {cfg.size}, {cfg.soft_reset_every}, {cfg.workers}"
         )
+    if cfg.reset not in COLLECT_RESETS:
+        raise ValueError(f"collect.reset must be one of {', '.join(COLLECT_RESETS)}, got {cfg.reset!r}")
     cfg.env.check()
     cfg.grid.make()  # raises on bad bins
     out = Path(cfg.output_dir())
