@@ -12,7 +12,7 @@ from foldrl.agent.action_grid import ActionGrid
 BASELINES = ("random", "oracle", "grid_oracle")  # evaluated beside the learned policies
 CENTRE_BIAS = 4.0  # direction bias of the random policy toward the workspace centre (collection and the baseline)
 
-__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "PipelineConfig", "ExperimentConfig",
+__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "ExperimentConfig", "COMPARISON", "EXPERIMENT_FIXED",
            "CurveConfig", "EvaluateConfig", "RandomBaselineConfig", "CalibrateConfig", "CheckConfig", "RecordConfig",
            "ReportConfig", "SweepConfig", "BASELINES", "CENTRE_BIAS", "PRESETS", "PRESET_HELP", "stage_presets", "COLLECT_PRESETS",
            "COLLECT_PRESET_HELP"]
@@ -155,29 +155,36 @@ class EvalConfig:
     trials: int = 10  # trials per goal (the paper: 10)
     max_folds: int = 5  # folds per trial at most; a trial stops at success
     goals: tuple[str, ...] = ()  # empty: every goal of the library
-    test_grid: bool = True  # also evaluate the scaled policy on 16 rotations x 5 scales
     baselines: tuple[str, ...] = BASELINES  # evaluated beside the policy: random, oracle, grid_oracle (empty: none)
-    ablation: bool = True  # also train the other method (no-scale beside scaled) on the same dataset
     seed: int = 0  # the trials' jittered starts and the random baseline (the final tables use 0)
     progress: bool = True  # show progress bars
 
 
 @dataclass
-class PipelineConfig:
-    collect: CollectConfig = field(default_factory=CollectConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    out: str = ""  # the run's folder; default runs/dqn_<method>_<backend>_<resolution>px
-
-
-@dataclass
 class ExperimentConfig:
-    method: str = "scaled"  # scaled | noscale | random | oracle | grid_oracle
+    """``recipes/experiment.py`` (what the sweeps run) and, with :data:`COMPARISON`,
+    ``recipes/dqn_scaled.py`` / ``dqn_noscale.py``: collect, train ``method``, evaluate, report."""
+
+    method: str = "scaled"  # scaled | noscale (trained here) or random | oracle | grid_oracle (baselines)
     collect: CollectConfig = field(default_factory=CollectConfig)  # the dataset; its grid is the training grid
     train: TrainConfig = field(default_factory=TrainConfig)
-    test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # rotations 0: the training grid
-    eval: EvalConfig = field(default_factory=lambda: EvalConfig(test_grid=False, baselines=(), ablation=False))
-    out: str = ""  # default runs/experiments/<method>_<backend>_<resolution>px_<rotations>x<scales>
+    test_grid: GridConfig = field(default_factory=lambda: GridConfig(rotations=0))  # the grid the method acts on in evaluation (rotations 0: the training grid)
+    fine_grid: bool = False  # also evaluate a scaled net on the paper's test-time grid, 16 rotations x 5 scales
+    ablation: bool = False  # also train the other learned method (no-scale beside scaled) on the same dataset
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(baselines=()))
+    out: str = ""  # the run's folder; default runs/<method>_<backend>_<resolution>px_<rotations>x<scales>
+
+
+# The defaults of recipes/dqn_scaled.py and dqn_noscale.py (the paper's comparison): the method on
+# the training grid and the 16 x 5 test-time grid, the other method trained on the same data, and
+# every baseline. recipes/experiment.py runs the method alone, as the sweeps need.
+COMPARISON = {"fine_grid": True, "ablation": True, "eval.baselines": BASELINES}
+# Settings the experiment sets itself, not offered on its command line.
+EXPERIMENT_FIXED = {
+    "train.dataset": "the experiment trains on the dataset at --collect.out",
+    "train.out": "the experiment trains into <out>/train (set --out)",
+    "train.method": "the experiment trains --method",
+}
 
 
 @dataclass
@@ -188,7 +195,7 @@ class CurveConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien", resolution=64))
     # seed 1: settings and checkpoints are chosen on this curve, the final tables use seed 0
     eval: EvalConfig = field(default_factory=lambda: EvalConfig(
-        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, test_grid=False, baselines=(), ablation=False))
+        trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, baselines=()))
     baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
     centre_bias: float = CENTRE_BIAS  # of the random baseline
     steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
@@ -266,8 +273,8 @@ class SweepConfig:
     progress: bool = True
 
 
-# The one preset table, in the pipeline's keys (collect.*, train.*, eval.*): the pipeline and the
-# single-method experiment use it as it is; collection uses its collect.* part.
+# The one preset table, in the experiment's keys (collect.*, train.*, eval.*, ...): the experiment
+# recipes use it as it is; collection uses its collect.* part.
 PRESET_HELP = {
     "paper": "the paper's settings on the analytic env: 200 px, 300 folds, 20k steps (~34 h on a 2-core CPU)",
     "cpu": "the paper's comparison on the analytic env at 64 px: 300 folds, 1500 steps per method, 10 trials (~20 min)",
@@ -288,7 +295,7 @@ PRESETS = {
                "collect.out": "datasets/random_sapien_64px_300", "train.steps": 1000, "train.early_stop_loss": 0.0,
                "train.cql_weight": 0.3, "train.cql_temperature": 0.1, "train.cql_other_bins": 3, "train.threads": 2,
                "eval.trials": 6, "eval.max_folds": 4, "eval.goals": ("small_inward", "double_inward"),
-               "eval.baselines": ("random", "grid_oracle"), "eval.test_grid": False, "eval.ablation": False},
+               "eval.baselines": ("random", "grid_oracle"), "fine_grid": False, "ablation": False},
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
 }

@@ -22,8 +22,7 @@ from foldrl.agent.action_grid import TEST_GRID
 from foldrl.agent.training import load_q
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, check_output_folder, parse_config
-from foldrl.experiments.pipeline import (
-    EvalConfig,
+from foldrl.evaluation.comparison import (
     baseline_policies,
     check_eval,
     eval_env,
@@ -31,7 +30,7 @@ from foldrl.experiments.pipeline import (
     greedy_policy,
     write_report,
 )
-from foldrl.settings import EvaluateConfig
+from foldrl.settings import EvalConfig, EvaluateConfig
 
 
 def _name(q, grid) -> str:

@@ -3,27 +3,22 @@
     python recipes/experiment.py --method=scaled --preset=cpu
     python recipes/experiment.py --method=noscale --collect.grid.rotations=16 --test_grid.rotations=16
     python recipes/experiment.py --method=random --eval.goals=triangle,small_inward
+    python recipes/experiment.py --method=scaled --fine_grid=true --ablation=true --eval.baselines=random,grid_oracle
     python recipes/experiment.py --help
 
-Collects (or reuses) the dataset, trains (scaled / noscale) or not (random / oracle), evaluates,
-writes ``out/metrics.json`` and logs ``success_rate`` (the sweeps' metric) to wandb (offline unless
+Collects (or reuses) the dataset, trains (scaled / noscale) or not (random / oracle / grid_oracle),
+evaluates the method alone unless told to add others, writes ``out/results.md`` and
+``out/metrics.json`` and logs ``success_rate`` (the sweeps' metric) to wandb (offline unless
 WANDB_MODE says otherwise). Under ``wandb agent`` the sweep's values arrive as ``--key=value``.
+``recipes/dqn_scaled.py`` is this with the paper's comparison as its defaults.
 """
 
 from __future__ import annotations
 
 import os
 
-from foldrl.cli import run_recipe
-from foldrl.config import parse_config
-from foldrl.experiments.experiment import EXPERIMENT_PRESET_HELP, EXPERIMENT_PRESETS, ExperimentConfig, run_experiment
-
-
-def main(argv=None) -> int:
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    return run_recipe(lambda: run_experiment(parse_config(ExperimentConfig(), argv, EXPERIMENT_PRESETS, prog="recipes/experiment.py",
-                                                                 preset_help=EXPERIMENT_PRESET_HELP)))
-
+from foldrl.experiments.experiment import experiment_main
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    raise SystemExit(experiment_main())

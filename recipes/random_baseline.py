@@ -11,7 +11,7 @@ from pathlib import Path
 
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, check_output_folder, parse_config
-from foldrl.experiments.pipeline import (
+from foldrl.evaluation.comparison import (
     BASELINES,
     baseline_policies,
     check_eval,

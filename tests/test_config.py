@@ -47,19 +47,19 @@ def test_help_lists_the_values_a_run_would_use(capsys):
 
 
 def test_help_explains_every_setting_and_preset_and_hides_what_the_recipe_sets(capsys):
-    from foldrl.experiments.pipeline import PIPELINE_FIXED, PIPELINE_PRESET_HELP, PIPELINE_PRESETS, PipelineConfig
+    from foldrl.settings import EXPERIMENT_FIXED, PRESET_HELP, PRESETS, ExperimentConfig
 
     with pytest.raises(SystemExit):
-        parse_config(PipelineConfig(), ["--help"], PIPELINE_PRESETS, preset_help=PIPELINE_PRESET_HELP, fixed=PIPELINE_FIXED)
+        parse_config(ExperimentConfig(), ["--help"], PRESETS, preset_help=PRESET_HELP, fixed=EXPERIMENT_FIXED)
     text = capsys.readouterr().out
     settings = [line for line in text.splitlines() if line.startswith("  --")]
     undescribed = [line for line in settings if "  " not in line.strip()]
     assert settings and not undescribed, undescribed  # every key has its description
     assert "--train.steps=20000" in text and "gradient steps" in text
-    for name in PIPELINE_PRESETS:
-        assert f"  {name:<10} {PIPELINE_PRESET_HELP[name]}" in text
+    for name in PRESETS:
+        assert f"  {name:<10} {PRESET_HELP[name]}" in text
     assert "--train.out=" not in text and "--train.dataset=" not in text
     with pytest.raises(ConfigError, match=r"--train.out cannot be set here: .*set --out"):
-        parse_config(PipelineConfig(), ["--train.out=x"], PIPELINE_PRESETS, fixed=PIPELINE_FIXED)
+        parse_config(ExperimentConfig(), ["--train.out=x"], PRESETS, fixed=EXPERIMENT_FIXED)
     with pytest.raises(ConfigError, match=r"unknown config key --train.stpes \(in train\); did you mean --train.steps"):
-        parse_config(PipelineConfig(), ["--train.stpes=3"], PIPELINE_PRESETS)
+        parse_config(ExperimentConfig(), ["--train.stpes=3"], PRESETS)

@@ -11,8 +11,7 @@ from foldrl.agent.training import TrainConfig, load_q, train
 from foldrl.config import parse_config
 from foldrl.data.collection import collect
 from foldrl.evaluation.learning_curve import CurveConfig, run_learning_curve, snapshot_steps
-from foldrl.experiments.pipeline import EvalConfig
-from foldrl.settings import COLLECT_PRESETS, CollectConfig, EnvConfig
+from foldrl.settings import COLLECT_PRESETS, CollectConfig, EnvConfig, EvalConfig
 
 os.environ["WANDB_MODE"] = "disabled"
 

@@ -6,8 +6,9 @@ clear margin. The numbers are measured and printed, not fixed: the assertion is 
 
 import os
 
-from foldrl.config import parse_config
-from foldrl.experiments.pipeline import PIPELINE_PRESETS, PipelineConfig, run_pipeline
+from foldrl.config import apply_overrides, parse_config
+from foldrl.experiments.experiment import run_experiment
+from foldrl.settings import COMPARISON, PRESETS, ExperimentConfig
 
 os.environ["WANDB_MODE"] = "disabled"
 
@@ -16,7 +17,7 @@ SINGLE_FOLD_GOALS = ("small_inward", "triangle")
 
 def test_scaled_policy_beats_random_on_single_fold_goals(tmp_path):
     cfg = parse_config(
-        PipelineConfig(),
+        apply_overrides(ExperimentConfig(), {"method": "scaled", **COMPARISON}),
         [
             "--preset=cpu",
             f"--out={tmp_path / 'run'}",
@@ -26,15 +27,15 @@ def test_scaled_policy_beats_random_on_single_fold_goals(tmp_path):
             "--train.early_stop_loss=0",  # a fixed budget: the measured margin, not the stopping rule, is under test
             "--eval.trials=10",
             f"--eval.goals={','.join(SINGLE_FOLD_GOALS)}",
-            "--eval.test_grid=false",
-            "--eval.ablation=false",
+            "--fine_grid=false",
+            "--ablation=false",
             "--collect.progress=false",
             "--train.progress=false",
             "--eval.progress=false",
         ],
-        PIPELINE_PRESETS,
+        PRESETS,
     )
-    summary = run_pipeline(cfg)
+    summary = run_experiment(cfg)
     results = summary["results"]
     scaled = sum(results["scaled"][g] for g in SINGLE_FOLD_GOALS)
     random = sum(results["random"][g] for g in SINGLE_FOLD_GOALS)

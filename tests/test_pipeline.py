@@ -78,7 +78,7 @@ def test_the_oracle_places_its_program_on_the_towel_where_it_lies():
     assert {goal: ev.success_count for goal, ev in res.items()} == {goal: 10 for goal in goals}
 
 
-def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
+def test_tiny_comparison_end_to_end_and_resume(tmp_path):
     out, data = tmp_path / "run", tmp_path / "data"
     args = ["recipes/dqn_scaled.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}", *QUIET]
     first = _run(args)
@@ -90,15 +90,15 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     assert cv2.imread(str(out / "iou_curves.png")) is not None
     assert cv2.imread(str(out / "heatmap_triangle.png")) is not None
     assert len(imageio.mimread(out / "rollout_triangle.gif")) >= 2
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "noscale", "random", "oracle", "grid_oracle"}
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["metrics"]["train_steps"] == 20 and set(summary["results"]) == {"scaled", "scaled 16x5", "noscale", "random", "oracle", "grid_oracle"}
     assert (out / "train_noscale" / "checkpoint.pt").exists()  # the ablation, trained on the same dataset
     losses = (out / "train" / "losses.csv").read_text()
     # the same command again: dataset complete, training done -> nothing is recollected or retrained
     again = _run(args)
     assert again.returncode == 0, again.stderr
     assert (out / "train" / "losses.csv").read_text() == losses
-    assert json.loads((out / "summary.json").read_text())["train_steps"] == 20
+    assert json.loads((out / "metrics.json").read_text())["metrics"]["train_steps"] == 20
     # evaluate the checkpoint on another grid; the no-scale ablation refuses untrained distances
     ev = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
                "--grid.rotations=16", "--eval.trials=1", "--eval.max_folds=1", "--eval.goals=triangle",
@@ -117,10 +117,10 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     assert re.search(r"\| edge_22deg \| [01]/1 \| n/a \| n/a \| n/a \| n/a \| [01]/1 \|", table), table
 
 
-def test_noscale_pipeline_and_its_grid_limit(tmp_path):
+def test_noscale_comparison_and_its_grid_limit(tmp_path):
     out, data = tmp_path / "run", tmp_path / "data"
     res = _run(["recipes/dqn_noscale.py", "--preset=tiny", "--collect.env.resolution=64", f"--out={out}", f"--collect.out={data}",
-                "--eval.baselines=", "--eval.ablation=false", *QUIET])
+                "--eval.baselines=", "--ablation=false", *QUIET])
     assert res.returncode == 0, res.stdout + res.stderr
     assert " noscale |" in (out / "results.md").read_text() and "16x5" not in (out / "results.md").read_text()
     bad = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
@@ -144,7 +144,7 @@ def test_unknown_goals_and_baselines_are_refused_before_any_work(tmp_path):
         assert not out.exists() and not data.exists()
 
 
-def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path):
+def test_the_main_jobs_preset_runs_the_experiment_on_the_physical_backend(tmp_path):
     """./run.sh's preset ``sapien`` end to end on SAPIEN + Newton, shrunk: 6 robot folds, 4 steps, one goal."""
     out, data = tmp_path / "run", tmp_path / "data"
     res = _run(["recipes/dqn_scaled.py", "--preset=sapien", "--collect.size=6", "--train.steps=4", "--eval.trials=1",
@@ -152,15 +152,16 @@ def test_the_main_jobs_preset_runs_the_pipeline_on_the_physical_backend(tmp_path
     assert res.returncode == 0, res.stdout + res.stderr
     config = json.loads((out / "config.json").read_text())
     assert config["collect"]["env"]["backend"] == "sapien" and config["collect"]["env"]["resolution"] == 64
-    assert config["eval"]["ablation"] is False and config["eval"]["test_grid"] is False
+    assert config["ablation"] is False and config["fine_grid"] is False and config["method"] == "scaled"
+    assert config["train"]["dataset"] == str(data) and config["train"]["out"] == str(out / "train")
     assert config["train"]["cql_weight"] == 0.3 and config["collect"]["out"] == str(data)
     meta = json.loads((data / "metadata.json").read_text())
     assert meta["settings"]["env"]["backend"] == "sapien" and meta["settings"]["size"] == 6
     physics = meta["sessions"][0]["physics"]  # the simulator's own settings are recorded with the data
     assert physics["cloth"] == json.loads(json.dumps(asdict(ClothConfig())))
     assert physics["move_time"] == 0.9 and physics["grasp_radius"] == 0.016
-    summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["results"]) == {"scaled", "random", "grid_oracle"} and summary["train_steps"] == 4
+    summary = json.loads((out / "metrics.json").read_text())
+    assert set(summary["results"]) == {"scaled", "random", "grid_oracle"} and summary["metrics"]["train_steps"] == 4
     assert "| small_inward |" in (out / "results.md").read_text()
     assert cv2.imread(str(out / "heatmap_small_inward.png")) is not None
     assert cv2.imread(str(out / "train" / "loss_curve.png")) is not None
@@ -173,9 +174,9 @@ def test_the_main_job_starts_from_the_committed_dataset_without_touching_it():
 
     from foldrl.config import parse_config
     from foldrl.data.collection import collect
-    from foldrl.experiments.pipeline import PIPELINE_PRESETS, PipelineConfig
+    from foldrl.settings import PRESETS, ExperimentConfig
 
-    cfg = parse_config(PipelineConfig(), ["--preset=sapien", "--collect.progress=false"], PIPELINE_PRESETS)
+    cfg = parse_config(ExperimentConfig(), ["--preset=sapien", "--collect.progress=false"], PRESETS)
     folder = ROOT / cfg.collect.out
     assert folder == ROOT / "datasets" / "random_sapien_64px_300"
 
@@ -212,9 +213,10 @@ def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path
 def test_the_tiny_preset_gives_the_reference_results_and_losses(tmp_path):
     """Refactors keep behaviour: the tiny preset's results.csv and both losses.csv equal the files in
     tests/reference/tiny/, written by the code before the refactor of the recipes, configs and
-    logging (this machine type). A deliberate change of the learner or the protocol rewrites them."""
+    logging, on the fp32 path (bf16, where a CPU has it, rounds differently). A deliberate change of
+    the learner or the protocol rewrites them."""
     out, data = tmp_path / "tiny", tmp_path / "data"
-    res = _run(["recipes/dqn_scaled.py", "--preset=tiny", f"--out={out}", f"--collect.out={data}", *QUIET])
+    res = _run(["recipes/dqn_scaled.py", "--preset=tiny", "--train.compute=fp32", f"--out={out}", f"--collect.out={data}", *QUIET])
     assert res.returncode == 0, res.stderr
     ref = ROOT / "tests" / "reference" / "tiny"
     assert (out / "results.csv").read_text() == (ref / "results.csv").read_text()

@@ -87,7 +87,7 @@ def _load_parameters(module: torch.nn.Module, params: dict, path) -> None:
 
 def check_train_config(cfg: TrainConfig) -> None:
     """Refuse training settings that are wrong whatever the dataset, before any work starts (the
-    pipeline calls it before collecting)."""
+    experiment calls it before collecting)."""
     if cfg.method not in METHODS:
         raise ValueError(f"unknown method {cfg.method!r}; choose from {METHODS}")
     if cfg.batch_size < 1 or cfg.steps < 1 or cfg.target_update < 1 or cfg.checkpoint_every < 1:

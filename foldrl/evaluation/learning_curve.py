@@ -37,9 +37,9 @@ from foldrl.agent.policies import GreedyFoldPolicy
 from foldrl.agent.qfunction import PixelQ
 from foldrl.agent.training import load_q
 from foldrl.config import check_output_folder, config_to_dict
+from foldrl.evaluation.comparison import BASELINES, baseline_policies, eval_env, evaluate_methods
 from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
-from foldrl.experiments.pipeline import BASELINES, EvalConfig, baseline_policies, eval_env, evaluate_methods
-from foldrl.settings import CurveConfig
+from foldrl.settings import CurveConfig, EvalConfig
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
 

@@ -1,1 +1,1 @@
-"""Runs that chain the stages: the pipeline, the single-method experiment, local sweeps and their reports."""
+"""Runs that chain the stages: the experiment runner, local sweeps and their reports."""
