@@ -169,7 +169,7 @@ def test_the_recipes_run_unchanged_on_the_hardware_backend(fold_server, tmp_path
     run = subprocess.run([sys.executable, "recipes/dqn_scaled.py", "--preset=tiny", *hw, f"--out={out}", f"--collect.out={data}", *quiet],
                          cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert run.returncode == 0, run.stderr
-    assert "Backend `hardware`" in (out / "results.md").read_text()
+    assert "`scaled` on `hardware` at" in (out / "results.md").read_text()
     assert json.loads((data / "metadata.json").read_text())["transitions"] == 40
     ev = subprocess.run(
         [sys.executable, "recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.backend=hardware",
