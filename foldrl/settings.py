@@ -199,6 +199,7 @@ class CurveConfig:
     baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
     centre_bias: float = CENTRE_BIAS  # of the random baseline
     steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
+    compute: str = "checkpoint"  # the nets' compute path: checkpoint (the one each trained with), auto, fp32 or bf16
     out: str = "runs/learning_curve"
 
 
@@ -210,6 +211,7 @@ class EvaluateConfig:
     grid: GridConfig = field(default_factory=GridConfig)  # the grid the checkpoint's net acts on (test-time bins)
     centre_bias: float = CENTRE_BIAS  # direction bias of the random baseline (as in collection)
     test_goals: tuple[str, ...] = ()  # goals the scaled net alone is evaluated on, on --grid and on the 16 x 5 grid
+    compute: str = "checkpoint"  # the nets' compute path: checkpoint (the one each trained with), auto, fp32 or bf16
     eval: EvalConfig = field(default_factory=EvalConfig)
     out: str = "runs/evaluate"  # results.md / results.csv / iou_curves.png go here
 

@@ -270,6 +270,18 @@ def test_a_checkpoint_of_another_network_layout_is_refused_by_name(dataset, tmp_
         train(TrainConfig(out=str(tmp_path / "old"), steps=6, **base))
 
 
+def test_a_checkpoint_acts_on_the_compute_path_it_trained_with(dataset, tmp_path):
+    """``load_q`` keeps the path recorded in the checkpoint (an evaluation gives the same table on a
+    CPU whose ``auto`` would choose the other path); a named path overrides it."""
+    base = dict(dataset=str(dataset.path), steps=2, checkpoint_every=2, progress=False, early_stop_window=1000)
+    for name in ("fp32", "bf16"):
+        train(TrainConfig(out=str(tmp_path / name), compute=name, **base))
+        assert load_q(tmp_path / name / "checkpoint.pt").fast is (name == "bf16")
+    assert load_q(tmp_path / "bf16" / "checkpoint.pt", "fp32").fast is False
+    with pytest.raises(ValueError, match="compute must be one of .*got 'fp16'"):
+        load_q(tmp_path / "fp32" / "checkpoint.pt", "fp16")
+
+
 def test_training_refuses_bad_settings(dataset, tmp_path):
     with pytest.raises(ValueError, match="unknown method 'fancy'"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "x"), method="fancy", steps=1, progress=False))

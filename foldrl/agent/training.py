@@ -65,11 +65,19 @@ def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -
     return PixelQ(FoldFCN(out_channels=1 if scaled else len(grid.scales)), grid, resolution, scaled=scaled, fast=fast)
 
 
-def load_q(checkpoint: str | Path, compute: str = "auto") -> PixelQ:
+ACT_COMPUTE_CHOICES = ("checkpoint", *COMPUTE_CHOICES)
+
+
+def load_q(checkpoint: str | Path, compute: str = "checkpoint") -> PixelQ:
     """The trained online Q of a checkpoint (its grid and resolution are stored with it), run on the
-    compute path ``compute`` (:func:`~foldrl.agent.compute.choose_compute`)."""
+    compute path ``compute``: ``checkpoint``, the path it trained with (so that an evaluation gives
+    the same table on any CPU), or a choice of :func:`~foldrl.agent.compute.choose_compute`."""
+    if compute not in ACT_COMPUTE_CHOICES:
+        raise ValueError(f"compute must be one of {ACT_COMPUTE_CHOICES}, got {compute!r}")
     state = load_checkpoint(checkpoint)
     meta = state["meta"]
+    if compute == "checkpoint":
+        compute = meta.get("compute") if meta.get("compute") in COMPUTE_CHOICES else "fp32"
     fast = choose_compute(compute).fast
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
     _load_parameters(q, state["q"], checkpoint)

@@ -35,7 +35,7 @@ from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.agent.checkpoints import load_checkpoint
 from foldrl.agent.policies import GreedyFoldPolicy
 from foldrl.agent.qfunction import PixelQ
-from foldrl.agent.training import load_q
+from foldrl.agent.training import ACT_COMPUTE_CHOICES, load_q
 from foldrl.config import check_output_folder, config_to_dict
 from foldrl.evaluation.comparison import BASELINES, baseline_policies, eval_env, evaluate_methods
 from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
@@ -188,6 +188,8 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
         raise ValueError(f"--baselines: unknown {unknown}; choose from {list(BASELINES)}")
     if cfg.eval.trials < 1 or cfg.eval.max_folds < 1:
         raise ValueError(f"trials and max_folds must be >= 1, got {cfg.eval.trials} and {cfg.eval.max_folds}")
+    if cfg.compute not in ACT_COMPUTE_CHOICES:
+        raise ValueError(f"--compute must be one of {ACT_COMPUTE_CHOICES}, got {cfg.compute!r}")
     return runs, goals
 
 
@@ -200,7 +202,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     for run, step, path in chosen:  # the data-side diagnostic costs no fold: added to results that lack it
         result = out / run.name / f"step_{step}.json"
         if result.exists() and "greedy_taken_fold" not in (saved := json.loads(result.read_text())).get("goal_discrimination", {}):
-            q = load_q(path)
+            q = load_q(path, cfg.compute)
             _write_json(result, {**saved, "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
     snapshots = [(run, step, path) for run, step, path in chosen if not (out / run.name / f"step_{step}.json").exists()]
     baselines = [name for name in cfg.baselines if not (out / "baselines" / f"{name}.json").exists()]
@@ -217,7 +219,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
 
         grid = None
         for run, step, path in snapshots:
-            q = load_q(path)
+            q = load_q(path, cfg.compute)
             if q.geometry.resolution != cfg.env.resolution:
                 raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
             grid = q.grid
@@ -237,7 +239,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                                                                "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
         for name in baselines:
             if grid is None:
-                grid = load_q(next(iter(snapshot_steps(runs[0]).values()))).grid
+                grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid
             make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, (name,))[name]
             _write_json(out / "baselines" / f"{name}.json",
                         {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
