@@ -19,12 +19,14 @@ from foldrl.cli import run_recipe
 from foldrl.config import parse_config
 from foldrl.evaluation.learning_curve import CurveConfig, run_learning_curve
 
+FIXED = {"eval.baselines": "the curve's baselines are --baselines (evaluated once, drawn as levels)"}
+
 
 def main(argv=None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     def body():
-        cfg = parse_config(CurveConfig(), argv, prog="recipes/learning_curve.py")
+        cfg = parse_config(CurveConfig(), argv, prog="recipes/learning_curve.py", fixed=FIXED)
         run_learning_curve(cfg)
         print((Path(cfg.out) / "curve.md").read_text())
 

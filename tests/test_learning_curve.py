@@ -81,7 +81,13 @@ def test_the_learning_curve_names_bad_settings(trained, tmp_path):
         run_learning_curve(CurveConfig(runs=(str(run),), eval=EvalConfig(goals=("triangel",)), out=str(tmp_path / "o")))
     with pytest.raises(ValueError, match="--runs=DIR"):
         run_learning_curve(CurveConfig(out=str(tmp_path / "o")))
+    with pytest.raises(ValueError, match="--compute must be one of .*got 'fp16'"):
+        run_learning_curve(CurveConfig(runs=(str(run),), compute="fp16", out=str(tmp_path / "o")))
     assert not (tmp_path / "o").exists()  # nothing written before the settings are checked
+    repo = Path(__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, "recipes/learning_curve.py", f"--runs={run}", "--eval.baselines=random"], cwd=repo,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--eval.baselines cannot be set here" in res.stderr, res.stderr
 
 
 def test_evaluate_recipe_takes_the_resolution_from_the_checkpoint(trained, tmp_path):
