@@ -30,6 +30,7 @@ Under a wandb sweep agent the settings also come from ``wandb.config``. wandb ru
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -134,8 +135,9 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             out = Path(default_out(cfg))
             check_experiment(cfg, out)
             out.mkdir(parents=True, exist_ok=True)
+        dataset = str(Path(cfg.collect.output_dir()))  # where collect() puts it
         if cfg.method in LEARNED_METHODS:  # what the run trains, so that config.json records it
-            cfg.train = _train_config(cfg, cfg.method, cfg.collect.output_dir(), out / "train")
+            cfg = dataclasses.replace(cfg, train=_train_config(cfg, cfg.method, dataset, out / "train"))
         if run is not None:
             run.config.update(flat_config(cfg), allow_val_change=True)
         (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
@@ -145,14 +147,14 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         env = eval_env(cfg.collect.env, cfg.eval)
         trained, policies, q = {}, {}, None
         if cfg.method in LEARNED_METHODS:
-            trained[cfg.method] = train(_train_config(cfg, cfg.method, str(data.path), out / "train"), logger=logger)
+            trained[cfg.method] = train(cfg.train, logger=logger)
             q = load_q(out / "train" / "checkpoint.pt")
             policies[cfg.method] = greedy_policy(q if test_grid.as_dict() == train_grid.as_dict() else q.with_grid(test_grid))
             if q.scaled and cfg.fine_grid and test_grid.as_dict() != TEST_GRID.as_dict():
                 policies[f"{cfg.method} 16x5"] = greedy_policy(q.with_grid(TEST_GRID))
             if cfg.ablation:
                 other = next(m for m in LEARNED_METHODS if m != cfg.method)
-                trained[other] = train(_train_config(cfg, other, str(data.path), out / f"train_{other}"))  # its own logger
+                trained[other] = train(_train_config(cfg, other, dataset, out / f"train_{other}"))  # its own logger
                 policies[other] = greedy_policy(load_q(out / f"train_{other}" / "checkpoint.pt"))
         # the random policy folds in the training bins; the grid oracle in the evaluated grid's
         names = [cfg.method] if cfg.method in BASELINES else []
