@@ -191,12 +191,12 @@ EXPERIMENT_FIXED = {
 class CurveConfig:
     """``recipes/learning_curve.py``: evaluate the kept snapshots of training runs."""
 
-    runs: tuple[str, ...] = ()  # training folders (TrainConfig.out) holding snapshots/step_<k>.pt
+    runs: tuple[str, ...] = ()  # training folders (TrainConfig.out) holding snapshots/step_<k>.pt (none: the baselines alone)
     env: EnvConfig = field(default_factory=lambda: EnvConfig(backend="sapien", resolution=64))
     # seed 1: settings and checkpoints are chosen on this curve, the final tables use seed 0
     eval: EvalConfig = field(default_factory=lambda: EvalConfig(
         trials=5, max_folds=4, goals=PAPER_GOALS, seed=1, baselines=()))
-    baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels
+    baselines: tuple[str, ...] = ("random", "grid_oracle")  # evaluated once, drawn as levels (on the first run's grid)
     centre_bias: float = CENTRE_BIAS  # of the random baseline
     steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
     compute: str = "checkpoint"  # the nets' compute path: checkpoint (the one each trained with), auto, fp32 or bf16

@@ -68,6 +68,9 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     assert (out / "scaled" / "step_2.json").stat().st_mtime_ns == stamp
     points = run_learning_curve(CurveConfig(**{**cfg.__dict__, "steps": ()}))
     assert [p["step"] for p in points] == [2, 4, 6]
+    # the baselines alone (no runs) act on the training grid and give the same counts
+    alone = CurveConfig(**{**cfg.__dict__, "runs": (), "out": str(root / "lc_baselines")})
+    assert run_learning_curve(alone) == [] and json.loads((root / "lc_baselines" / "baselines" / "grid_oracle.json").read_text()) == grid_oracle
     # goal images of other settings are refused, naming the file
     with pytest.raises(ValueError, match="goal_images.npz holds the goal images of other settings"):
         run_learning_curve(CurveConfig(**{**cfg.__dict__, "env": EnvConfig(backend="ideal", resolution=32, towel_size=0.28)}))
@@ -80,7 +83,7 @@ def test_the_learning_curve_names_bad_settings(trained, tmp_path):
     with pytest.raises(ValueError, match="unknown goal 'triangel'"):
         run_learning_curve(CurveConfig(runs=(str(run),), eval=EvalConfig(goals=("triangel",)), out=str(tmp_path / "o")))
     with pytest.raises(ValueError, match="--runs=DIR"):
-        run_learning_curve(CurveConfig(out=str(tmp_path / "o")))
+        run_learning_curve(CurveConfig(baselines=(), out=str(tmp_path / "o")))
     with pytest.raises(ValueError, match="--compute must be one of .*got 'fp16'"):
         run_learning_curve(CurveConfig(runs=(str(run),), compute="fp16", out=str(tmp_path / "o")))
     assert not (tmp_path / "o").exists()  # nothing written before the settings are checked

@@ -39,7 +39,7 @@ from foldrl.agent.training import ACT_COMPUTE_CHOICES, load_q
 from foldrl.config import check_output_folder, config_to_dict
 from foldrl.evaluation.comparison import BASELINES, baseline_policies, eval_env, evaluate_methods
 from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
-from foldrl.settings import CurveConfig, EvalConfig
+from foldrl.settings import CurveConfig, EvalConfig, GridConfig
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
 
@@ -173,8 +173,8 @@ def _dataset_of(snapshot: Path) -> str:
 
 
 def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
-    if not cfg.runs:
-        raise ValueError("--runs=DIR[,DIR...] is required: training folders with snapshots/")
+    if not cfg.runs and not cfg.baselines:
+        raise ValueError("--runs=DIR[,DIR...] is required (training folders with snapshots/), or --baselines alone")
     check_output_folder(cfg.out, "--out")
     runs = [Path(r) for r in cfg.runs]
     for run in runs:
@@ -238,8 +238,8 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                                                                "diagnostic": ranks,
                                                                "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
         for name in baselines:
-            if grid is None:
-                grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid
+            if grid is None:  # the first run's grid; without runs, the training grid (8 x 3)
+                grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid if runs else GridConfig().make()
             make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, (name,))[name]
             _write_json(out / "baselines" / f"{name}.json",
                         {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
