@@ -12,6 +12,11 @@ of the analytic env.
     python benchmarks/train_step_speed.py --res 64   # one size
     python benchmarks/train_step_speed.py --res 64 --no-bf16   # skip the bf16 column (slow on AVX2-only CPUs)
     python benchmarks/train_step_speed.py --states physical --no-bf16
+    python benchmarks/train_step_speed.py --states physical --device cuda   # the CUDA rows beside the CPU's
+
+The last table is the greedy action on the test-time 16 x 5 grid (one state: the flat towel of the
+first batch, which fills its canvases, so the crop saves least there) on the path chosen here,
+and with ``--device cuda`` on the GPU (bf16 where it supports it).
 
 One step = batch 10: Q at the taken pixel (forward + backward at each sample's own scale) and the
 double-DQN target (online argmax over 8 rotations x 3 scales of every next state, target value at
@@ -28,11 +33,11 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from envs import ResetMode, make_env
-from foldrl.agent.action_grid import TRAIN_GRID
-from foldrl.agent.compute import choose_compute
+from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID
+from foldrl.agent.compute import check_device, choose_compute
 from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
-from foldrl.agent.policies import RandomFoldPolicy
+from foldrl.agent.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.agent.qfunction import PixelQ
 from foldrl.data.dataset import FoldDataset
 
@@ -100,22 +105,45 @@ def physical_transitions(resolution: int) -> TensorDict:
     }, batch_size=[10])
 
 
-def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int, crop: bool = False) -> float:
+def _sync(device: str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int, crop: bool = False, device: str = "cpu") -> float:
     torch.manual_seed(0)
-    loss = FoldDQNLoss(PixelQ(FoldFCN(), TRAIN_GRID, resolution, fast=fast, crop=crop))
+    loss = FoldDQNLoss(PixelQ(FoldFCN(), TRAIN_GRID, resolution, fast=fast, crop=crop).to(device))
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
 
     def one():
-        out = loss(batch)
+        out = loss(batch.to(device))  # the copy from the CPU is part of a training step
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
+        float(out["td_loss"])  # training reads the loss every step
 
     one()  # warm-up
+    _sync(device)
     start = time.perf_counter()
     for _ in range(steps):
         one()
+    _sync(device)
     return (time.perf_counter() - start) / steps
+
+
+def time_greedy(resolution: int, fast: bool, state: TensorDict, repeats: int = 3, device: str = "cpu") -> float:
+    """Seconds of one greedy action on the 16 x 5 grid, best of ``repeats``."""
+    torch.manual_seed(0)
+    policy = GreedyFoldPolicy(PixelQ(FoldFCN(), TEST_GRID, resolution, fast=fast).to(device))
+    policy(state.clone())  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        policy(state.clone())
+        _sync(device)
+        best = min(best, time.perf_counter() - start)
+    return best
 
 
 def conv_peak(dtype_fast: bool) -> float:
@@ -139,12 +167,22 @@ def main() -> None:
     parser.add_argument("--no-bf16", dest="bf16", action="store_false", help="skip the bf16 column")
     parser.add_argument("--states", choices=("analytic", "physical"), default="analytic",
                         help="where the batch's states come from (physical: the committed 64 px dataset, resized)")
+    parser.add_argument("--device", default="", help="also time the step and the greedy action on this device (e.g. cuda)")
     args = parser.parse_args()
+    if args.device:
+        try:
+            check_device(args.device)
+        except ValueError as err:
+            parser.error(str(err))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     peak32, peak16 = conv_peak(False), conv_peak(True)
     print(f"measured 3x3 conv peak: {peak32:.0f} GFLOP/s fp32, {peak16:.0f} GFLOP/s bf16 channels_last\n")
     path = choose_compute("auto")
-    print(f"compute path chosen here: {path.name} ({path.reason}); states: {args.states}\n")
+    print(f"compute path chosen here: {path.name} ({path.reason}); states: {args.states}")
+    gpu_path = choose_compute("auto", args.device) if args.device else None
+    if gpu_path is not None:
+        print(f"on {args.device}: {gpu_path.name} ({gpu_path.reason})")
+    print()
     print("| px | eager fp32 s/step | channels_last+bf16 s/step | speed-up | GFLOP/step | fp32 GFLOP/s (% peak) | bf16 GFLOP/s (% peak) |")
     print("|---|---|---|---|---|---|---|")
     rows = []
@@ -162,12 +200,42 @@ def main() -> None:
         )
         cropped = time_steps(res, False, batch, args.steps, crop=True)
         half = batch_for(res, terminal=5, states=args.states)
-        rows.append((res, slow, cropped, time_steps(res, path.fast, half, args.steps, crop=True)))
+        gpu = time_steps(res, gpu_path.fast, half, args.steps, crop=True, device=args.device) if args.device else None
+        rows.append((res, slow, cropped, time_steps(res, path.fast, half, args.steps, crop=True), gpu))
+    gpu_head = f" {args.device}: {gpu_path.name}, cropped, 5 of 10 terminal | speed-up |" if args.device else ""
     print(f"\n| px | reference: fp32, whole canvases, all 10 bootstrapped, s/step | fp32, cropped, all bootstrapped | crop speed-up "
-          f"| as trained: {path.name}, cropped, 5 of 10 terminal | speed-up |")
-    print("|---|---|---|---|---|---|")
-    for res, ref, cropped, now in rows:
-        print(f"| {res} | {ref:.2f} | {cropped:.2f} | {ref / cropped:.2f}x | {now:.2f} | {ref / now:.2f}x |")
+          f"| as trained: {path.name}, cropped, 5 of 10 terminal | speed-up |{gpu_head}")
+    print("|---|---|---|---|---|---|" + ("---|---|" if args.device else ""))
+    for res, ref, cropped, now, gpu in rows:
+        gpu_cells = f" {gpu:.3f} | {ref / gpu:.1f}x |" if gpu is not None else ""
+        print(f"| {res} | {ref:.2f} | {cropped:.2f} | {ref / cropped:.2f}x | {now:.2f} | {ref / now:.2f}x |{gpu_cells}")
+    print(f"\ngreedy action, {TEST_GRID.rotations} x {len(TEST_GRID.scales)} bins, the first state of each batch (a flat towel "
+          "for --states analytic):")
+    print("| px | fp32, whole canvases, s | as acting: " + path.name + ", cropped, s | speed-up |"
+          + (f" {args.device}: {gpu_path.name}, cropped, s | speed-up |" if args.device else ""))
+    print("|---|---|---|---|" + ("---|---|" if args.device else ""))
+    for res in args.res:
+        state = batch_for(res, states=args.states)[:1].select("pixels", "fabric_mask", "goal_pixels")
+        ref = time_greedy_whole(res, state)
+        now = time_greedy(res, path.fast, state)
+        cells = f"| {res} | {ref:.3f} | {now:.3f} | {ref / now:.2f}x |"
+        if args.device:
+            gpu = time_greedy(res, gpu_path.fast, state, device=args.device)
+            cells += f" {gpu:.4f} | {ref / gpu:.0f}x |"
+        print(cells, flush=True)
+
+
+def time_greedy_whole(resolution: int, state: TensorDict, repeats: int = 3) -> float:
+    """The reference greedy action: eager fp32, whole canvases."""
+    torch.manual_seed(0)
+    policy = GreedyFoldPolicy(PixelQ(FoldFCN(), TEST_GRID, resolution, crop=False))
+    policy(state.clone())
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        policy(state.clone())
+        best = min(best, time.perf_counter() - start)
+    return best
 
 
 if __name__ == "__main__":

@@ -144,6 +144,7 @@ class TrainConfig:
     snapshots: tuple[int, ...] = ()  # steps whose policy is also kept, as <out>/snapshots/step_<k>.pt (learning curves)
     seed: int = 0  # network initialisation, sampling, relabelling and augmentation
     compute: str = "auto"  # fp32, bf16 (channels_last + bf16 autocast) or auto: the faster on this machine
+    device: str = "cpu"  # cpu, cuda or cuda:N: where the networks train
     threads: int = 0  # torch threads (0: leave as is)
     progress: bool = True  # show a progress bar
     logger: str = "wandb"  # TorchRL logger for the metrics: wandb (offline unless WANDB_MODE says otherwise), csv, tensorboard or none ("")
@@ -200,6 +201,7 @@ class CurveConfig:
     centre_bias: float = CENTRE_BIAS  # of the random baseline
     steps: tuple[int, ...] = ()  # only these snapshot steps (empty: all)
     compute: str = "checkpoint"  # the nets' compute path: checkpoint (the one each trained with), auto, fp32 or bf16
+    device: str = "cpu"  # cpu, cuda or cuda:N: where the nets act (the envs stay on the CPU)
     out: str = "runs/learning_curve"
 
 
@@ -212,6 +214,7 @@ class EvaluateConfig:
     centre_bias: float = CENTRE_BIAS  # direction bias of the random baseline (as in collection)
     test_goals: tuple[str, ...] = ()  # goals the scaled net alone is evaluated on, on --grid and on the 16 x 5 grid
     compute: str = "checkpoint"  # the nets' compute path: checkpoint (the one each trained with), auto, fp32 or bf16
+    device: str = "cpu"  # cpu, cuda or cuda:N: where the nets act (the envs stay on the CPU)
     eval: EvalConfig = field(default_factory=EvalConfig)
     out: str = "runs/evaluate"  # results.md / results.csv / iou_curves.png go here
 

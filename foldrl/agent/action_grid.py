@@ -77,7 +77,7 @@ class GridGeometry:
         self.grid = grid
         self.resolution = int(resolution)
         self.scaled = scaled  # False: the no-scale ablation (rotation only, canvas = R)
-        self._grids: dict[tuple[str, int], torch.Tensor] = {}
+        self._grids: dict[tuple[str, int, str], torch.Tensor] = {}
 
     # ---- sizes
     def canvas(self, j: int) -> int:
@@ -170,15 +170,19 @@ class GridGeometry:
             m = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2) / k
         return torch.cat([m, torch.zeros(len(angle), 2, 1, dtype=m.dtype)], dim=-1).float()
 
-    def sampling_grid(self, scale: int, inverse: bool = False) -> torch.Tensor:
-        """Precomputed grid [n_rot, S, S, 2] (S: canvas of ``scale``, or R for ``inverse``)."""
-        key = ("inv" if inverse else "fwd", scale)
+    def sampling_grid(self, scale: int, inverse: bool = False, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Precomputed grid [n_rot, S, S, 2] (S: canvas of ``scale``, or R for ``inverse``), kept per device."""
+        device = torch.device(device)
+        key = ("inv" if inverse else "fwd", scale, str(device))
         if key not in self._grids:
-            size = self.resolution if inverse else self.canvas(scale)
-            theta = self._theta(scale, inverse)
-            self._grids[key] = torch.nn.functional.affine_grid(
-                theta, [len(theta), 1, size, size], align_corners=False
-            )
+            if device.type == "cpu":
+                size = self.resolution if inverse else self.canvas(scale)
+                theta = self._theta(scale, inverse)
+                self._grids[key] = torch.nn.functional.affine_grid(
+                    theta, [len(theta), 1, size, size], align_corners=False
+                )
+            else:  # the CPU grid, copied once: the same sampling points on every device
+                self._grids[key] = self.sampling_grid(scale, inverse).to(device)
         return self._grids[key]
 
     def warp(self, images: torch.Tensor, rot: torch.Tensor, scale: int, mode: str = "bilinear", padding: str = "border",
@@ -188,7 +192,7 @@ class GridGeometry:
         or are zero (``padding="zeros"``, for masks). With ``window`` (a
         :class:`~foldrl.agent.qfunction.CanvasWindow`) only each canvas's window is sampled:
         ``[B, C, window.height, window.width]``."""
-        grid = self.sampling_grid(scale)[torch.as_tensor(rot)]
+        grid = self.sampling_grid(scale, device=images.device)[torch.as_tensor(rot, device=images.device)]
         if window is not None:
             grid = window.take(grid.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
         grid = grid.to(images.device, images.dtype)
@@ -197,7 +201,7 @@ class GridGeometry:
     def unwarp(self, maps: torch.Tensor, rot: torch.Tensor, scale: int, fill: float = float("nan")) -> torch.Tensor:
         """Canvas maps ``[B, C, S, S]`` of bins (rot[b], scale) -> the original frame ``[B, C, R, R]``;
         original pixels that the canvas does not cover get ``fill``."""
-        grid = self.sampling_grid(scale, inverse=True)[torch.as_tensor(rot)].to(maps.device, maps.dtype)
+        grid = self.sampling_grid(scale, True, maps.device)[torch.as_tensor(rot, device=maps.device)].to(maps.dtype)
         out = torch.nn.functional.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         cover = torch.nn.functional.grid_sample(
             torch.ones_like(maps[:, :1]), grid, mode="nearest", padding_mode="zeros", align_corners=False

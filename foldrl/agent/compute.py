@@ -1,10 +1,14 @@
-"""Which compute path runs the Q-network on this machine: plain fp32, or bf16 autocast in channels_last.
+"""Which device and compute path run the Q-network: plain fp32, or bf16 autocast in channels_last.
 
 bf16 pays only where the CPU has fast bf16 instructions (AVX-512 BF16, AMX): on an AVX2-only CPU
 its convolutions run several times slower than fp32. ``choose_compute("auto")`` therefore decides
 per machine: fp32 where torch reports no AVX-512 capability, else a short timing of the paper's
 FCN in both paths (about a second), cached per CPU model, torch version and thread count in
-``$FOLDRL_CACHE`` (default ``~/.cache/foldrl``). ``"fp32"`` and ``"bf16"`` force a path.
+``$FOLDRL_CACHE`` (default ``~/.cache/foldrl``). ``"fp32"`` and ``"bf16"`` force a path. On a
+CUDA device ``auto`` is bf16 where the GPU supports it (every GPU since Ampere), else fp32.
+
+``check_device`` turns ``cpu``, ``cuda`` or ``cuda:N`` into a ``torch.device``, refusing a CUDA device
+this machine does not have before any work starts.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["COMPUTE_CHOICES", "ComputePath", "choose_compute"]
+__all__ = ["COMPUTE_CHOICES", "ComputePath", "check_device", "choose_compute"]
 
 COMPUTE_CHOICES = ("auto", "fp32", "bf16")
 
@@ -72,14 +76,35 @@ def _measure() -> ComputePath:
     return ComputePath(name, f"CPU capability {capability}; FCN forward fp32 {fp32 * 1e3:.0f} ms, bf16 {bf16 * 1e3:.0f} ms: {name}")
 
 
-def choose_compute(choice: str = "auto", device: str = "cpu") -> ComputePath:
+def check_device(device: str) -> torch.device:
+    """``cpu``, ``cuda`` or ``cuda:N`` as a ``torch.device``; a CUDA device that torch does not see here
+    is an error naming it."""
+    text = str(device)
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {text!r}")
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ValueError(f"device {text!r}: torch {torch.__version__} sees no CUDA device on this machine")
+        if dev.index is not None and dev.index >= count:
+            raise ValueError(f"device {text!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    return dev
+
+
+def choose_compute(choice: str = "auto", device: str | torch.device = "cpu") -> ComputePath:
     """The compute path for ``choice`` (``auto``, ``fp32`` or ``bf16``) on ``device``."""
     if choice not in COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {choice!r}")
     if choice != "auto":
         return ComputePath(choice, f"forced ({choice})")
-    if device != "cpu":
-        return ComputePath("fp32", f"device {device}: fp32")
+    if torch.device(device).type == "cuda":
+        if torch.cuda.is_bf16_supported():
+            return ComputePath("bf16", f"device {device} ({torch.cuda.get_device_name(device)}) supports bf16: bf16")
+        return ComputePath("fp32", f"device {device} ({torch.cuda.get_device_name(device)}) has no bf16: fp32")
     key = f"{_cpu_model()}|torch {torch.__version__}|threads {torch.get_num_threads()}"
     cache = Path(os.environ.get("FOLDRL_CACHE", Path.home() / ".cache" / "foldrl")) / "compute_path.json"
     try:

@@ -119,7 +119,8 @@ class FoldDQNLoss(LossModule):
             n_rot, n_scale = q.grid.rotations, len(q.grid.scales)
             taken_bin = (rot[chosen] * n_scale + scale[chosen])[:, None]
             # other bins without the taken one: uniform over the remaining n_rot * n_scale - 1
-            other = torch.rand(len(chosen), n_rot * n_scale - 1).argsort(dim=1)[:, : self.cql_other_bins]
+            # drawn on the CPU generator whatever the device, so that a resume draws the same
+            other = torch.rand(len(chosen), n_rot * n_scale - 1).argsort(dim=1)[:, : self.cql_other_bins].to(x.device)
             other = other + (other >= taken_bin).long()
             samples = chosen[:, None].expand_as(other).reshape(-1)
             o_rot, o_scale = (other // n_scale).reshape(-1), (other % n_scale).reshape(-1)
@@ -135,7 +136,8 @@ class FoldDQNLoss(LossModule):
         q = self.value_network
         x = observation_input(tensordict["pixels"], tensordict["goal_pixels"])
         x_next = observation_input(tensordict["next", "pixels"], tensordict["next", "goal_pixels"])
-        rot, scale, row, col, inside = q.geometry.bins_of(tensordict["action"])
+        # the bins on the CPU (the grid's tables live there), then on the batch's device
+        rot, scale, row, col, inside = (t.to(x.device) for t in q.geometry.bins_of(tensordict["action"].cpu()))
         reward = tensordict["next", "reward"].reshape(-1).float()
         terminal = tensordict["next", "terminated"].reshape(-1)
         contrast = inside & terminal if self.cql_weight > 0 else torch.zeros_like(inside)

@@ -14,7 +14,9 @@ pixels are valid picks, ``("pick_valid", "scale_<j>")``. It runs its network (th
 Picks are restricted to the fabric: a canvas pixel is valid iff it samples the fabric mask. The
 greedy action is the argmax over rotations x scales x valid pixels (:func:`argmax_bins`), decoded
 to a physical fold by the geometry. ``fast=True`` runs the network in channels_last with bf16
-autocast on the CPU.
+autocast, on the CPU or a CUDA device. The module runs on the device of its parameters (``.to``);
+``forward``, ``greedy`` and ``values_at`` take inputs on any device and give their results on the
+inputs' device, so acting code (envs are on the CPU) needs no device handling.
 
 ``crop=True`` (the default) runs the network on each canvas's :class:`CanvasWindow` only: the
 fabric's extent plus the network's receptive field, on its stride-8 lattice. Canvases are padded
@@ -180,24 +182,36 @@ class PixelQ(TensorDictModuleBase):
             )
         return PixelQ(self.net, grid, self.geometry.resolution, scaled=self.scaled, fast=self.fast, crop=self.crop)
 
+    @property
+    def device(self) -> torch.device:
+        """Where the network's weights are (and so where it computes). Read from its first convolution's
+        weight: inside a loss's functional call the weights are plain tensors, not parameters."""
+        conv = next(m for m in self.net.modules() if isinstance(m, torch.nn.Conv2d))
+        return conv.weight.device
+
     def _run(self, x: torch.Tensor) -> torch.Tensor:
         """The network's heatmaps of canvases ``[B, 6, S, S]`` (fp32 out, whatever ran inside)."""
         if not self.fast:
             return self._heatmaps(x)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast(x.device.type, dtype=torch.bfloat16):
             return self._heatmaps(x.contiguous(memory_format=torch.channels_last)).float()
 
     def _heatmaps(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"]
 
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network input ``[B, 6, R, R]`` and fabric masks ``[B, R, R]`` of ``tensordict``, on this module's device."""
+        pixels = tensordict["pixels"].to(self.device)
+        x = observation_input(pixels, tensordict["goal_pixels"].to(self.device))
+        return x, tensordict["fabric_mask"].to(self.device).reshape(-1, *pixels.shape[-3:-1])
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         pixels = tensordict["pixels"]
         batch = pixels.shape[:-3]
-        x = observation_input(pixels, tensordict["goal_pixels"])
-        q_maps, valid = self.all_maps(x, tensordict["fabric_mask"].reshape(-1, *pixels.shape[-3:-1]))
+        q_maps, valid = self.all_maps(*self._inputs(tensordict))
         for j, (q, ok) in enumerate(zip(q_maps, valid)):
-            tensordict.set(("q_maps", f"scale_{j}"), q.reshape(*batch, *q.shape[1:]))
-            tensordict.set(("pick_valid", f"scale_{j}"), ok.reshape(*batch, *ok.shape[1:]))
+            tensordict.set(("q_maps", f"scale_{j}"), q.reshape(*batch, *q.shape[1:]).to(pixels.device))
+            tensordict.set(("pick_valid", f"scale_{j}"), ok.reshape(*batch, *ok.shape[1:]).to(pixels.device))
         return tensordict
 
     def read_maps(self, tensordict: TensorDictBase) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -242,7 +256,7 @@ class PixelQ(TensorDictModuleBase):
         crop = self.crop if crop is None else crop
         b = x.shape[0]
         n_rot = self.grid.rotations
-        rot = torch.arange(n_rot).repeat(b)
+        rot = torch.arange(n_rot, device=x.device).repeat(b)
         xs = x.repeat_interleave(n_rot, dim=0)
         ms = mask.float().reshape(b, 1, *mask.shape[-2:]).repeat_interleave(n_rot, dim=0)
 
@@ -283,19 +297,21 @@ class PixelQ(TensorDictModuleBase):
             yield j, idx, self.maps(x[idx], rot[idx], j, need=need).float()
 
     def values_at(self, x: torch.Tensor, rot: torch.Tensor, scale: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
-        """Q of each sample's own bin at its canvas pixel: ``[B]`` (the loss's single pixel)."""
-        out = torch.empty(x.shape[0], dtype=torch.float32, device=x.device)
+        """Q of each sample's own bin at its canvas pixel: ``[B]`` (the loss's single pixel), on ``x``'s device."""
+        home, dev = x.device, self.device
+        x, rot, scale, row, col = (t.to(dev) for t in (x, rot, scale, row, col))
+        out = torch.empty(x.shape[0], dtype=torch.float32, device=dev)
         for _, idx, q in self.maps_by_scale(x, rot, scale, pixel=(row, col)):
-            out[idx] = q[torch.arange(len(idx)), row[idx], col[idx]]
-        return out
+            out[idx] = q[torch.arange(len(idx), device=dev), row[idx], col[idx]]
+        return out.to(home)
 
     def greedy(self, tensordict: TensorDictBase, crop: bool | None = None) -> tuple[Greedy, list[torch.Tensor]]:
-        """The best bin and pixel per sample of ``tensordict`` (read-only), and the per-scale maps
-        ``[B, n_rot, S_j, S_j]`` (whole with ``crop=False``)."""
-        pixels = tensordict["pixels"]
-        x = observation_input(pixels, tensordict["goal_pixels"])
-        q_maps, valid = self.all_maps(x, tensordict["fabric_mask"].reshape(-1, *pixels.shape[-3:-1]), crop=crop)
-        return argmax_bins(q_maps, valid), q_maps
+        """The best bin and pixel per sample of ``tensordict`` (read-only; on its device), and the per-scale
+        maps ``[B, n_rot, S_j, S_j]`` (whole with ``crop=False``; on this module's device)."""
+        home = tensordict["pixels"].device
+        q_maps, valid = self.all_maps(*self._inputs(tensordict), crop=crop)
+        best = argmax_bins(q_maps, valid)
+        return Greedy(*(t.to(home) for t in (best.value, best.rot, best.scale, best.row, best.col))), q_maps
 
     @contextlib.contextmanager
     def evaluating(self):

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from foldrl.agent.action_grid import ActionGrid
 from foldrl.agent.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
-from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, choose_compute
+from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, check_device, choose_compute
 from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ
@@ -68,20 +68,21 @@ def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -
 ACT_COMPUTE_CHOICES = ("checkpoint", *COMPUTE_CHOICES)
 
 
-def load_q(checkpoint: str | Path, compute: str = "checkpoint") -> PixelQ:
-    """The trained online Q of a checkpoint (its grid and resolution are stored with it), run on the
-    compute path ``compute``: ``checkpoint``, the path it trained with (so that an evaluation gives
-    the same table on any CPU), or a choice of :func:`~foldrl.agent.compute.choose_compute`."""
+def load_q(checkpoint: str | Path, compute: str = "checkpoint", device: str = "cpu") -> PixelQ:
+    """The trained online Q of a checkpoint (its grid and resolution are stored with it), on ``device``,
+    run on the compute path ``compute``: ``checkpoint``, the path it trained with (so that an
+    evaluation gives the same table on any CPU), or a choice of :func:`~foldrl.agent.compute.choose_compute`."""
     if compute not in ACT_COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {ACT_COMPUTE_CHOICES}, got {compute!r}")
+    dev = check_device(device)
     state = load_checkpoint(checkpoint)
     meta = state["meta"]
     if compute == "checkpoint":
         compute = meta.get("compute") if meta.get("compute") in COMPUTE_CHOICES else "fp32"
-    fast = choose_compute(compute).fast
+    fast = choose_compute(compute, dev).fast
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
     _load_parameters(q, state["q"], checkpoint)
-    return q
+    return q.to(dev)
 
 
 def _load_parameters(module: torch.nn.Module, params: dict, path) -> None:
@@ -109,6 +110,7 @@ def check_train_config(cfg: TrainConfig) -> None:
         raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {cfg.damaged!r}")
     if cfg.compute not in COMPUTE_CHOICES:
         raise ValueError(f"compute must be one of {COMPUTE_CHOICES}, got {cfg.compute!r}")
+    check_device(cfg.device)
     check_logger(cfg.logger)
     check_output_folder(cfg.out)
 
@@ -138,13 +140,14 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
 
+    device = check_device(cfg.device)
     resumed = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
     if resumed is not None and cfg.compute == "auto" and resumed["meta"].get("compute") in ("fp32", "bf16"):
         compute = ComputePath(resumed["meta"]["compute"], "kept from the checkpoint being resumed")
     else:
-        compute = choose_compute(cfg.compute)
+        compute = choose_compute(cfg.compute, device)
     torch.manual_seed(cfg.seed)
-    q = build_q(cfg.method, grid, resolution, fast=compute.fast)
+    q = build_q(cfg.method, grid, resolution, fast=compute.fast).to(device)
     loss_module = FoldDQNLoss(q, gamma=cfg.gamma, cql_weight=cfg.cql_weight, cql_temperature=cfg.cql_temperature,
                               cql_other_bins=cfg.cql_other_bins)
     updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
@@ -155,7 +158,7 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     buffer.append_transform(her)
     buffer.append_transform(augment)
     meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "dataset": str(cfg.dataset),
-            "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name}
+            "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name, "device": str(device)}
 
     step, recent, stopped_early, paper_stop_step = 0, deque(maxlen=cfg.early_stop_window), False, None
     if resumed is not None:
@@ -212,7 +215,8 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         with StepBoundary() as boundary:
             while step < cfg.steps and not stopped_early:
                 whole = False
-                batch = buffer.sample()
+                # sampled, relabelled and augmented on the CPU (a batch is a few MB), then on the device
+                batch = buffer.sample().to(device)
                 metrics = loss_module(batch)
                 optimiser.zero_grad()
                 metrics["loss"].backward()
@@ -252,6 +256,7 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     (out / "train_summary.json").write_text(
         json.dumps({"steps": step, "stopped_early": stopped_early, "final_mean_loss": sum(recent) / max(1, len(recent)),
                     "paper_stop_step": paper_stop_step, "compute": compute.name, "compute_reason": compute.reason,
+                    "device": str(device),
                     "seconds_this_session": time.time() - start, "steps_this_session": step - done_before}, indent=2)
     )
     return TrainResult(out, step, stopped_early, sum(recent) / max(1, len(recent)), time.time() - start)

@@ -33,6 +33,7 @@ from envs import ResetMode, reset_request
 from envs.goals import PAPER_GOALS, get_goal
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.agent.checkpoints import load_checkpoint
+from foldrl.agent.compute import check_device
 from foldrl.agent.policies import GreedyFoldPolicy
 from foldrl.agent.qfunction import PixelQ
 from foldrl.agent.training import ACT_COMPUTE_CHOICES, load_q
@@ -190,6 +191,7 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
         raise ValueError(f"trials and max_folds must be >= 1, got {cfg.eval.trials} and {cfg.eval.max_folds}")
     if cfg.compute not in ACT_COMPUTE_CHOICES:
         raise ValueError(f"--compute must be one of {ACT_COMPUTE_CHOICES}, got {cfg.compute!r}")
+    check_device(cfg.device)
     return runs, goals
 
 
@@ -202,7 +204,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     for run, step, path in chosen:  # the data-side diagnostic costs no fold: added to results that lack it
         result = out / run.name / f"step_{step}.json"
         if result.exists() and "greedy_taken_fold" not in (saved := json.loads(result.read_text())).get("goal_discrimination", {}):
-            q = load_q(path, cfg.compute)
+            q = load_q(path, cfg.compute, cfg.device)
             _write_json(result, {**saved, "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
     snapshots = [(run, step, path) for run, step, path in chosen if not (out / run.name / f"step_{step}.json").exists()]
     baselines = [name for name in cfg.baselines if not (out / "baselines" / f"{name}.json").exists()]
@@ -219,7 +221,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
 
         grid = None
         for run, step, path in snapshots:
-            q = load_q(path, cfg.compute)
+            q = load_q(path, cfg.compute, cfg.device)
             if q.geometry.resolution != cfg.env.resolution:
                 raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
             grid = q.grid

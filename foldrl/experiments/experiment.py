@@ -148,14 +148,14 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         trained, policies, q = {}, {}, None
         if cfg.method in LEARNED_METHODS:
             trained[cfg.method] = train(cfg.train, logger=logger)
-            q = load_q(out / "train" / "checkpoint.pt")
+            q = load_q(out / "train" / "checkpoint.pt", device=cfg.train.device)
             policies[cfg.method] = greedy_policy(q if test_grid.as_dict() == train_grid.as_dict() else q.with_grid(test_grid))
             if q.scaled and cfg.fine_grid and test_grid.as_dict() != TEST_GRID.as_dict():
                 policies[f"{cfg.method} 16x5"] = greedy_policy(q.with_grid(TEST_GRID))
             if cfg.ablation:
                 other = next(m for m in LEARNED_METHODS if m != cfg.method)
                 trained[other] = train(_train_config(cfg, other, dataset, out / f"train_{other}"))  # its own logger
-                policies[other] = greedy_policy(load_q(out / f"train_{other}" / "checkpoint.pt"))
+                policies[other] = greedy_policy(load_q(out / f"train_{other}" / "checkpoint.pt", device=cfg.train.device))
         # the random policy folds in the training bins; the grid oracle in the evaluated grid's
         names = [cfg.method] if cfg.method in BASELINES else []
         names += [b for b in cfg.eval.baselines if b not in names]

@@ -44,6 +44,6 @@ class GreedyFoldPolicy(TensorDictModuleBase):
                 for b in range(best.rot.shape[0]):
                     j, r = int(best.scale[b]), int(best.rot[b])
                     chosen = q_maps[j][b : b + 1, r : r + 1]
-                    rows.append(self.q.geometry.unwarp(chosen, torch.tensor([r]), j)[0, 0])
+                    rows.append(self.q.geometry.unwarp(chosen, torch.tensor([r]), j)[0, 0].to(best.rot.device))
                 tensordict.set("q_heatmap", torch.stack(rows).reshape(*batch, *mask_shape))
         return tensordict
