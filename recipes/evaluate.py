@@ -48,10 +48,10 @@ def main(argv=None) -> int:
         check_output_folder(cfg.out)
         check_eval(EvalConfig(goals=cfg.test_goals))
         grid = cfg.grid.make()
-        q = load_q(cfg.checkpoint, cfg.compute).with_grid(grid)
+        q = load_q(cfg.checkpoint, cfg.compute, cfg.device).with_grid(grid)
         nets = [(_name(q, grid), q)]
         if cfg.ablation_checkpoint:
-            other = load_q(cfg.ablation_checkpoint, cfg.compute)
+            other = load_q(cfg.ablation_checkpoint, cfg.compute, cfg.device)
             nets.append((_name(other, other.grid), other))
         if cfg.env.resolution == 0:
             cfg.env.resolution = q.geometry.resolution
