@@ -252,6 +252,10 @@ def test_resume_across_a_target_update_inside_the_early_stop_window_is_exact(dat
             assert torch.equal(torch.as_tensor(sa[key]), torch.as_tensor(sb[key])), key
     assert a["recent"] == b["recent"] and a["updater_counter"] == b["updater_counter"] and a["step"] == b["step"] == 8
     assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
+    # the same command again trains nothing more; without the early stop it trains on to --steps
+    assert train(TrainConfig(out=str(tmp_path / "resumed"), **base)).steps == 8
+    longer = train(TrainConfig(out=str(tmp_path / "resumed"), **{**base, "early_stop_loss": 0.0, "steps": 11}))
+    assert longer.steps == 11 and not longer.stopped_early and len(_losses(tmp_path / "resumed")) == 11
 
 
 def test_a_checkpoint_of_another_network_layout_is_refused_by_name(dataset, tmp_path):

@@ -172,8 +172,11 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         her.generator.set_state(state["rng"]["her"])
         augment.generator.set_state(state["rng"]["augment"])
         step, recent = state["step"], deque(state["recent"], maxlen=cfg.early_stop_window)
-        stopped_early = state.get("stopped_early", False)
         paper_stop_step = state.get("paper_stop_step")
+        # a run that stopped early stays stopped only under a rule that still fires: resumed with a
+        # lower --early_stop_loss (0: never) it trains on to --steps
+        stopped_early = bool(state.get("stopped_early", False)) and len(recent) == cfg.early_stop_window \
+            and sum(recent) / len(recent) < cfg.early_stop_loss
 
     def save() -> None:
         save_checkpoint(
