@@ -165,6 +165,34 @@ def test_bf16_channels_last_keeps_the_argmax():
     assert (ref.value - fast.value).abs().max() <= 0.02 * ref.value.abs().max() + 1e-3
 
 
+def test_bf16_maps_of_a_trained_net_do_not_tie_at_the_max():
+    """A trained net's Q-values lie near 1, where bf16 steps are 1/128: its maps must come out of an
+    fp32 head, or dozens of pixels tie at the max and the pick lands off the fp32 one. On physical
+    states with their own results as goals, the bf16 path's best value is unique and its folds are
+    the fp32 path's (same bin, pick within 2 px)."""
+    from helpers import ROOT
+
+    from foldrl.agent.training import load_q
+
+    snapshot = ROOT / "pretrained" / "sapien_64px" / "scaled_cql" / "snapshots" / "step_2000.pt"
+    td = _physical_states()
+    td.set("goal_pixels", td["next", "pixels"])
+    picks = {}
+    for compute in ("fp32", "bf16"):
+        q = load_q(snapshot, compute)
+        with q.evaluating():
+            best, maps = q.greedy(td)
+            _, valid = q.all_maps(*q._inputs(td))
+        picks[compute] = q.geometry.action_of(best.rot, best.scale, best.row, best.col)
+        if compute == "bf16":
+            for i in range(len(td)):
+                j = int(best.scale[i])
+                assert int((maps[j][i][valid[j][i]] == best.value[i]).sum()) == 1, i
+    same_bin = (picks["fp32"][:, 2:] == picks["bf16"][:, 2:]).all(dim=1)
+    near = (picks["fp32"][:, :2] - picks["bf16"][:, :2]).norm(dim=1) <= 2.0
+    assert int((same_bin & near).sum()) >= 9
+
+
 def test_the_fcn_and_the_q_are_tensordict_modules():
     net = FoldFCN()
     assert isinstance(net, TensorDictModule) and isinstance(PixelQ(net, TRAIN_GRID, 32), TensorDictModuleBase)

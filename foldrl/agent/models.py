@@ -14,6 +14,7 @@ over the stride-8 phases): a window of the input whose origin lies on the stride
 the same heatmap at every pixel that far from the window's cut edges, which is what lets
 :class:`~foldrl.agent.qfunction.PixelQ` run the network on the fabric's part of a canvas only.
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
+Under bf16 autocast the last upsampling and the head run in fp32, so the heatmaps do not tie.
 
 ``FoldFCN`` is a ``tensordict.nn.TensorDictModule`` around the convolutions (:class:`FCNLayers`): it reads ``"q_input"`` (``[B, 6, H, W]``, the observation and
 goal channels in the canvas frame of one rotation/scale bin) and writes ``"q_heatmaps"``
@@ -65,8 +66,12 @@ class FCNLayers(nn.Module):
         for conv in self.decoder:
             x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
             x = F.relu(conv(x))
-        x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
-        return self.head(x)[..., :h, :w]
+        # the last upsampling and the head in fp32 even under bf16 autocast: bf16 keeps 8 bits of
+        # mantissa, so Q-values near 1 would fall on steps of 1/128 and tie over dozens of pixels at
+        # the max, a tie the greedy pick would break by raster order, centimetres off the peak
+        with torch.autocast(x.device.type, enabled=False):
+            x = F.interpolate(x.to(self.head.weight.dtype), scale_factor=2.0, mode="bilinear", align_corners=False)
+            return self.head(x)[..., :h, :w]
 
 
 class FoldFCN(TensorDictModule):
