@@ -131,10 +131,11 @@ def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int, crop:
     return (time.perf_counter() - start) / steps
 
 
-def time_greedy(resolution: int, fast: bool, state: TensorDict, repeats: int = 3, device: str = "cpu") -> float:
+def time_greedy(resolution: int, fast: bool, state: TensorDict, repeats: int = 3, device: str = "cpu",
+                crop: bool = True) -> float:
     """Seconds of one greedy action on the 16 x 5 grid, best of ``repeats``."""
     torch.manual_seed(0)
-    policy = GreedyFoldPolicy(PixelQ(FoldFCN(), TEST_GRID, resolution, fast=fast).to(device))
+    policy = GreedyFoldPolicy(PixelQ(FoldFCN(), TEST_GRID, resolution, fast=fast, crop=crop).to(device))
     policy(state.clone())  # warm-up
     best = float("inf")
     for _ in range(repeats):
@@ -216,26 +217,13 @@ def main() -> None:
     print("|---|---|---|---|" + ("---|---|" if args.device else ""))
     for res in args.res:
         state = batch_for(res, states=args.states)[:1].select("pixels", "fabric_mask", "goal_pixels")
-        ref = time_greedy_whole(res, state)
+        ref = time_greedy(res, False, state, crop=False)  # the reference: eager fp32, whole canvases
         now = time_greedy(res, path.fast, state)
         cells = f"| {res} | {ref:.3f} | {now:.3f} | {ref / now:.2f}x |"
         if args.device:
             gpu = time_greedy(res, gpu_path.fast, state, device=args.device)
             cells += f" {gpu:.4f} | {ref / gpu:.0f}x |"
         print(cells, flush=True)
-
-
-def time_greedy_whole(resolution: int, state: TensorDict, repeats: int = 3) -> float:
-    """The reference greedy action: eager fp32, whole canvases."""
-    torch.manual_seed(0)
-    policy = GreedyFoldPolicy(PixelQ(FoldFCN(), TEST_GRID, resolution, crop=False))
-    policy(state.clone())
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        policy(state.clone())
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 if __name__ == "__main__":

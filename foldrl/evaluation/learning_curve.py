@@ -32,6 +32,7 @@ import torch
 from envs import ResetMode, reset_request
 from envs.goals import PAPER_GOALS, get_goal
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
+from foldrl.agent.action_grid import TRAIN_GRID
 from foldrl.agent.checkpoints import load_checkpoint
 from foldrl.agent.compute import check_device
 from foldrl.agent.policies import GreedyFoldPolicy
@@ -40,7 +41,7 @@ from foldrl.agent.training import ACT_COMPUTE_CHOICES, load_q
 from foldrl.config import check_output_folder, config_to_dict
 from foldrl.evaluation.comparison import BASELINES, baseline_policies, eval_env, evaluate_methods
 from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
-from foldrl.settings import CurveConfig, EvalConfig, GridConfig
+from foldrl.settings import CurveConfig, EvalConfig
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
 
@@ -241,7 +242,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                                                                "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
         for name in baselines:
             if grid is None:  # the first run's grid; without runs, the training grid (8 x 3)
-                grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid if runs else GridConfig().make()
+                grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid if runs else TRAIN_GRID
             make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, (name,))[name]
             _write_json(out / "baselines" / f"{name}.json",
                         {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
