@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import subprocess
 import sys
@@ -6,11 +7,18 @@ from pathlib import Path
 
 import cv2
 import pytest
+import torch
 
 from foldrl.agent.training import TrainConfig, load_q, train
 from foldrl.config import parse_config
 from foldrl.data.collection import collect
-from foldrl.evaluation.learning_curve import CurveConfig, run_learning_curve, snapshot_steps
+from foldrl.evaluation.learning_curve import (
+    CurveConfig,
+    crease_shift_px,
+    goal_discrimination,
+    run_learning_curve,
+    snapshot_steps,
+)
 from foldrl.settings import COLLECT_PRESETS, CollectConfig, EnvConfig, EvalConfig
 
 os.environ["WANDB_MODE"] = "disabled"
@@ -51,6 +59,8 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
         disc = p["goal_discrimination"]  # the data-side diagnostic: greedy Q is at least Q at the taken pick
         assert 20 <= disc["transitions"] <= 40 and disc["max_q_reached"] >= disc["q_taken_reached"] - 1e-6
         assert 0.0 <= disc["overrated"] <= 1.0 and 0.0 <= disc["greedy_taken_fold"] <= disc["greedy_taken_bin"] <= 1.0
+        assert disc["greedy_taken_crease"] <= disc["greedy_taken_bin"]
+        assert (disc["crease_shift_cm"] is None) == (disc["greedy_taken_bin"] == 0)
     grid_oracle = json.loads((out / "baselines" / "grid_oracle.json").read_text())
     assert grid_oracle["successes"] == {"triangle": 1}
     assert "| scaled (scaled) | 6 | " in (out / "curve.md").read_text()
@@ -74,6 +84,27 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     # goal images of other settings are refused, naming the file
     with pytest.raises(ValueError, match="goal_images.npz holds the goal images of other settings"):
         run_learning_curve(CurveConfig(**{**cfg.__dict__, "env": EnvConfig(backend="ideal", resolution=32, towel_size=0.28)}))
+
+
+def test_the_crease_shift_is_the_picks_move_along_the_fold():
+    # folds to the right (0 deg), up (90 deg: towards row 0) and down-left (225 deg), picks at (10, 10)
+    actions = torch.tensor([[10.0, 10.0, 0.0, 0.13], [10.0, 10.0, math.pi / 2, 0.13], [10.0, 10.0, 5 * math.pi / 4, 0.13]])
+    along = crease_shift_px(torch.tensor([[10.0, 13.0], [10.0, 13.0], [13.0, 7.0]]), actions)  # 3 px right, right, down-left
+    across = crease_shift_px(torch.tensor([[13.0, 10.0], [6.0, 10.0], [7.0, 7.0]]), actions)  # 3 px down, 4 up, up-left
+    assert torch.allclose(along, torch.tensor([3.0, 0.0, 3 * math.sqrt(2)], dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(across, torch.tensor([0.0, 4.0, 0.0], dtype=torch.float64), atol=1e-6)
+
+
+def test_hindsight_accuracy_counts_picks_by_their_crease(trained):
+    root, run, _ = trained
+    q = load_q(snapshot_steps(run)[6])
+    loose = goal_discrimination(q, root / "ds", crease_m=1.0)  # any pick of the bin: the bin count
+    assert loose["greedy_taken_crease"] == loose["greedy_taken_bin"]
+    # a pick within 2 px moves the crease by at most 2 px (2.06 cm at 32 px over 0.33 m)
+    near = goal_discrimination(q, root / "ds", crease_m=0.021)
+    assert near["greedy_taken_fold"] <= near["greedy_taken_crease"] <= near["greedy_taken_bin"]
+    exact = goal_discrimination(q, root / "ds", crease_m=0.0)
+    assert exact["greedy_taken_crease"] <= near["greedy_taken_crease"]
 
 
 def test_the_learning_curve_names_bad_settings(trained, tmp_path):

@@ -92,14 +92,27 @@ def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dic
     }, row_images
 
 
-def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: int = 0, near_px: float = 2.0) -> dict:
+def crease_shift_px(picks: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """How far (image pixels) moving each taken fold's pick (``actions[:, :2]``, row and col) to ``picks``
+    moves its crease: the part of the move along the fold's direction (a fold of the same angle and
+    distance from a pick moved along the crease has the same crease)."""
+    angle = actions[:, 2].double()  # image frame, y up: direction (-sin, cos) in (row, col)
+    direction = torch.stack([-torch.sin(angle), torch.cos(angle)], 1)
+    return ((picks[:, :2].double() - actions[:, :2].double()) * direction).sum(1).abs()
+
+
+def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: int = 0, near_px: float = 2.0,
+                        crease_m: float = 0.01) -> dict:
     """Over ``n`` fixed usable transitions of the dataset (chosen by ``seed``): the mean of the greedy
     Q with the goal the taken fold made (``max_q_reached``), of Q at the taken fold with that goal
     (``q_taken_reached``) and of the greedy Q with another, random dataset observation as the goal
     (``max_q_random``); and ``overrated``, the share of transitions whose random-goal greedy Q is at
     least its reached-goal greedy Q; and how often the greedy fold for the goal the taken fold made is
     that fold: the same bin (``greedy_taken_bin``), and also a pick within ``near_px`` image pixels
-    (``greedy_taken_fold``, hindsight accuracy on the training data)."""
+    (``greedy_taken_fold``, hindsight accuracy on the training data). A pick moved along the crease
+    folds alike on a flat towel, one moved along the fold moves the crease by as much: so also the
+    same bin with the pick within ``crease_m`` of the taken one along the fold (``greedy_taken_crease``)
+    and, over the same-bin transitions, the median of that shift (``crease_shift_cm``; None if none)."""
     from foldrl.agent.qfunction import observation_input
     from foldrl.data.dataset import FoldDataset
 
@@ -120,10 +133,15 @@ def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: 
     same_bin = (reached.rot == rot) & (reached.scale == scale)
     greedy_pick = q.geometry.action_of(reached.rot, reached.scale, reached.row, reached.col)[:, :2]
     near = (greedy_pick - td["action"][:, :2]).norm(dim=1) <= near_px
+    env = dataset.metadata["settings"]["env"]
+    along_m = crease_shift_px(greedy_pick, td["action"]) * (env["workspace_size"] / env["resolution"])
+    shifts = along_m[same_bin]
     return {"transitions": len(pick), "max_q_reached": float(reached.value.mean()),
             "q_taken_reached": float(taken.mean()), "max_q_random": float(random.value.mean()),
             "overrated": float((random.value >= reached.value).float().mean()),
-            "greedy_taken_bin": float(same_bin.float().mean()), "greedy_taken_fold": float((same_bin & near).float().mean())}
+            "greedy_taken_bin": float(same_bin.float().mean()), "greedy_taken_fold": float((same_bin & near).float().mean()),
+            "greedy_taken_crease": float((same_bin & (along_m <= crease_m)).float().mean()),
+            "crease_shift_cm": float(100 * shifts.median()) if len(shifts) else None}
 
 
 def _fold_text(grid, rot_scale) -> str:
@@ -204,7 +222,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     chosen = [(run, step, path) for run in runs for step, path in snapshot_steps(run).items() if not cfg.steps or step in cfg.steps]
     for run, step, path in chosen:  # the data-side diagnostic costs no fold: added to results that lack it
         result = out / run.name / f"step_{step}.json"
-        if result.exists() and "greedy_taken_fold" not in (saved := json.loads(result.read_text())).get("goal_discrimination", {}):
+        if result.exists() and "greedy_taken_crease" not in (saved := json.loads(result.read_text())).get("goal_discrimination", {}):
             q = load_q(path, cfg.compute, cfg.device)
             _write_json(result, {**saved, "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
     snapshots = [(run, step, path) for run, step, path in chosen if not (out / run.name / f"step_{step}.json").exists()]
@@ -265,7 +283,10 @@ def _discrimination_text(point: dict) -> str:
 
 def _hindsight_text(point: dict) -> str:
     d = point.get("goal_discrimination", {})
-    return "-" if "greedy_taken_fold" not in d else f"{d['greedy_taken_bin']:.2f} / {d['greedy_taken_fold']:.2f}"
+    if "greedy_taken_crease" not in d:
+        return "-"
+    shift = "-" if d["crease_shift_cm"] is None else f"{d['crease_shift_cm']:.1f} cm"
+    return f"{d['greedy_taken_bin']:.2f} / {d['greedy_taken_crease']:.2f} / {d['greedy_taken_fold']:.2f} ({shift})"
 
 
 def write_curve(out: Path, goals: list[str]) -> list[dict]:
@@ -288,7 +309,7 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
             for g in goals:
                 w.writerow(["", b["method"], "", g, b["successes"].get(g, ""), b["trials"], ""])
     lines = ["| run | step | " + " | ".join(goals) + " | all | oracle fold's rank (median) | greedy Q: made goal / random goal "
-             "| greedy = taken: bin / fold |", "|---|---|" + "---|" * (len(goals) + 4)]
+             "| greedy = taken: bin / crease within 1 cm / pick within 2 px (median crease shift) |", "|---|---|" + "---|" * (len(goals) + 4)]
     for r in points:
         total = sum(r["successes"].get(g, 0) for g in goals)
         rank = np.median([r["diagnostic"][g]["oracle_rank"] for g in goals])
