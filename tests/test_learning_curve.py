@@ -89,10 +89,12 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
 def test_the_crease_shift_is_the_picks_move_along_the_fold():
     # folds to the right (0 deg), up (90 deg: towards row 0) and down-left (225 deg), picks at (10, 10)
     actions = torch.tensor([[10.0, 10.0, 0.0, 0.13], [10.0, 10.0, math.pi / 2, 0.13], [10.0, 10.0, 5 * math.pi / 4, 0.13]])
-    along = crease_shift_px(torch.tensor([[10.0, 13.0], [10.0, 13.0], [13.0, 7.0]]), actions)  # 3 px right, right, down-left
-    across = crease_shift_px(torch.tensor([[13.0, 10.0], [6.0, 10.0], [7.0, 7.0]]), actions)  # 3 px down, 4 up, up-left
-    assert torch.allclose(along, torch.tensor([3.0, 0.0, 3 * math.sqrt(2)], dtype=torch.float64), atol=1e-6)
-    assert torch.allclose(across, torch.tensor([0.0, 4.0, 0.0], dtype=torch.float64), atol=1e-6)
+    # first: the picks moved 3 px right, 3 px right, 3 px down and 3 left (along, across, along the fold);
+    # second: 3 px down, 4 px up, 3 px up and 3 left (across, along, across): only the part along the fold counts
+    first = crease_shift_px(torch.tensor([[10.0, 13.0], [10.0, 13.0], [13.0, 7.0]]), actions)
+    second = crease_shift_px(torch.tensor([[13.0, 10.0], [6.0, 10.0], [7.0, 7.0]]), actions)
+    assert torch.allclose(first, torch.tensor([3.0, 0.0, 3 * math.sqrt(2)], dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(second, torch.tensor([0.0, 4.0, 0.0], dtype=torch.float64), atol=1e-6)
 
 
 def test_hindsight_accuracy_counts_picks_by_their_crease(trained):

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from envs import ResetMode, reset_request
+from envs.camera import CameraModel
 from envs.goals import PAPER_GOALS, get_goal
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.agent.action_grid import TRAIN_GRID
@@ -96,7 +97,7 @@ def crease_shift_px(picks: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """How far (image pixels) moving each taken fold's pick (``actions[:, :2]``, row and col) to ``picks``
     moves its crease: the part of the move along the fold's direction (a fold of the same angle and
     distance from a pick moved along the crease has the same crease)."""
-    angle = actions[:, 2].double()  # image frame, y up: direction (-sin, cos) in (row, col)
+    angle = actions[:, 2].double()  # the camera's convention (envs.camera): direction (-sin, cos) in (row, col)
     direction = torch.stack([-torch.sin(angle), torch.cos(angle)], 1)
     return ((picks[:, :2].double() - actions[:, :2].double()) * direction).sum(1).abs()
 
@@ -134,7 +135,8 @@ def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: 
     greedy_pick = q.geometry.action_of(reached.rot, reached.scale, reached.row, reached.col)[:, :2]
     near = (greedy_pick - td["action"][:, :2]).norm(dim=1) <= near_px
     env = dataset.metadata["settings"]["env"]
-    along_m = crease_shift_px(greedy_pick, td["action"]) * (env["workspace_size"] / env["resolution"])
+    camera = CameraModel(resolution=env["resolution"], workspace_size=env["workspace_size"])
+    along_m = crease_shift_px(greedy_pick, td["action"]) * camera.pixel_size
     shifts = along_m[same_bin]
     return {"transitions": len(pick), "max_q_reached": float(reached.value.mean()),
             "q_taken_reached": float(taken.mean()), "max_q_random": float(random.value.mean()),
