@@ -158,24 +158,28 @@ def kernel_profile(resolution: int, program: str = "double_triangle") -> dict[st
     return {g: (v[0], v[1]) for g, v in spent.items()}
 
 
-def parallel_rate(workers: int, resolution: int, folds_per_worker: int = 4) -> float:
-    """Folds per hour of ``workers`` envs stepped together by TorchRL's ParallelEnv (random policy)."""
+def parallel_rate(workers: int, resolution: int, shared_buffers: bool = False, folds_per_worker: int = 4) -> tuple[float, float]:
+    """Folds per hour of ``workers`` envs stepped together by TorchRL's ParallelEnv (random policy),
+    and the parent process's CPU time over the wall time meanwhile. ``shared_buffers`` is TorchRL's
+    default, whose parent spin-waits; otherwise the envs come from collection's :func:`parallel_envs`."""
     import functools
 
     from torchrl.envs import ParallelEnv
 
     from foldrl.agent.policies import RandomFoldPolicy
+    from foldrl.data.collection import parallel_envs
 
-    env = ParallelEnv(workers, [functools.partial(make_env, "sapien", resolution=resolution, seed=i) for i in range(workers)])
+    factories = [functools.partial(make_env, "sapien", resolution=resolution, seed=i) for i in range(workers)]
+    env = ParallelEnv(workers, factories) if shared_buffers else parallel_envs(factories)
     policy = RandomFoldPolicy(seed=0)
     td = env.reset()
     td = env.step(policy(td))["next"]  # warm-up fold in every worker
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     for _ in range(folds_per_worker):
         td = env.step(policy(td))["next"]
-    seconds = time.perf_counter() - t
+    seconds, parent_cpu = time.perf_counter() - t, time.process_time() - cpu
     env.close()
-    return workers * folds_per_worker * 3600 / seconds
+    return workers * folds_per_worker * 3600 / seconds, parent_cpu / seconds
 
 
 def random_fold_statuses(name: str, resolution: int, folds: int, seed: int) -> dict:
@@ -251,10 +255,17 @@ def main() -> None:
             counts = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items(), key=lambda kv: -kv[1]))
             print(f"| {name} | {counts} | {r['seconds_per_fold']:.2f} |", flush=True)
     if args.parallel:
-        one = parallel_rate(1, args.resolution)
-        many = parallel_rate(args.parallel, args.resolution)
+        one, one_cpu = parallel_rate(1, args.resolution)
+        spun, spun_cpu = parallel_rate(args.parallel, args.resolution, shared_buffers=True)
+        many, many_cpu = parallel_rate(args.parallel, args.resolution)
         print()
-        print(f"random folds per hour: 1 env {one:.0f}, {args.parallel} envs (ParallelEnv) {many:.0f} ({many / one:.2f}x)")
+        print(f"random folds per hour, {args.parallel} envs in worker processes (TorchRL ParallelEnv) against 1:")
+        print()
+        print("| envs | parent | folds per hour | vs 1 env | parent's CPU time / wall time |")
+        print("|---|---|---|---|---|")
+        print(f"| 1 | blocks on the pipe | {one:.0f} | 1.00x | {one_cpu:.2f} |")
+        print(f"| {args.parallel} | spin-waits on shared buffers (TorchRL's default) | {spun:.0f} | {spun / one:.2f}x | {spun_cpu:.2f} |")
+        print(f"| {args.parallel} | blocks on the pipes (collection's) | {many:.0f} | {many / one:.2f}x | {many_cpu:.2f} |")
 
 
 def print_table(rows: list[tuple[str, dict]], base: dict | None) -> None:

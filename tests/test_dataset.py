@@ -1,3 +1,4 @@
+import functools
 import hashlib
 import json
 import os
@@ -11,9 +12,10 @@ from pathlib import Path
 import cv2
 import pytest
 import torch
+from torchrl.envs import Transform, TransformedEnv
 
 from foldrl.config import parse_config
-from foldrl.data.collection import collect
+from foldrl.data.collection import collect, parallel_envs
 from foldrl.data.dataset import DatasetSettingsError, FoldDataset, transition_checksums
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
 
@@ -130,6 +132,39 @@ def test_parallel_collection(tmp_path):
         seed=0, workers=1, physics={"move_time": 0.9})
     with pytest.warns(UserWarning, match=r"(?s)other physical settings.*move_time: dataset has 0.9"):
         assert collect(cfg).complete
+
+
+class _SlowFold(Transform):
+    """Holds its worker for 0.2 s in every step, as a simulated fold does."""
+
+    def _step(self, tensordict, next_tensordict):
+        time.sleep(0.2)
+        return next_tensordict
+
+
+def _slow_env(seed: int):
+    from envs import make_env
+
+    return TransformedEnv(make_env("ideal", resolution=32, seed=seed), _SlowFold())
+
+
+def test_parallel_workers_leave_the_parent_idle_while_they_fold():
+    """The parent waits for its workers without spinning: TorchRL's shared buffers would have it
+    poll their done flags and take a core the workers need."""
+    from foldrl.agent.policies import RandomFoldPolicy
+
+    env = parallel_envs([functools.partial(_slow_env, i) for i in range(2)])
+    try:
+        policy = RandomFoldPolicy(seed=0)
+        td = env.step(policy(env.reset()))["next"]
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(5):
+            td = env.step(policy(td))["next"]
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    finally:
+        env.close()
+    assert wall >= 1.0  # the workers slept through five steps together
+    assert cpu < 0.25 * wall, f"the parent used {cpu:.2f} s of CPU in {wall:.2f} s"
 
 
 def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):

@@ -32,7 +32,7 @@ from foldrl.data.dataset import FoldDataset, describe_differences
 from foldrl.agent.policies import RandomFoldPolicy
 from foldrl.settings import CollectConfig
 
-__all__ = ["collect", "CollectResult", "save_transition_sheet", "COLLECT_RESETS"]
+__all__ = ["collect", "CollectResult", "save_transition_sheet", "parallel_envs", "COLLECT_RESETS"]
 
 COLLECT_RESETS = ("soft", "flat_jittered")  # the resets random collection may use
 
@@ -54,6 +54,15 @@ def _make_env(cfg: CollectConfig, seed: int):
     from envs import ResetMode
 
     return cfg.env.make(default_reset=ResetMode.parse(cfg.reset), max_folds=cfg.soft_reset_every, seed=seed)
+
+
+def parallel_envs(factories) -> ParallelEnv:
+    """One worker process per factory, the parent blocking on their pipes while they step.
+
+    With shared buffers (TorchRL's default) the parent spin-waits on the workers' done flags and
+    takes a whole core from them; a fold's answer is a few images, cheap to send through a pipe.
+    """
+    return ParallelEnv(len(factories), list(factories), use_buffers=False)
 
 
 def _on_disk(answer) -> dict:
@@ -118,7 +127,7 @@ def _collect(cfg: CollectConfig) -> CollectResult:
         return CollectResult(dataset.path, len(dataset), 0, 0.0, True)
     seed = _session_seed(cfg.seed, done_before)
     if cfg.workers > 1:
-        env = ParallelEnv(cfg.workers, [functools.partial(_make_env, cfg, seed + i) for i in range(cfg.workers)])
+        env = parallel_envs([functools.partial(_make_env, cfg, seed + i) for i in range(cfg.workers)])
     else:
         env = _make_env(cfg, seed)
     policy = RandomFoldPolicy(cfg.grid.make(), centre_bias=cfg.centre_bias, seed=seed)
