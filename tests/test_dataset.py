@@ -167,11 +167,12 @@ def test_parallel_workers_leave_the_parent_idle_while_they_fold():
     assert cpu < 0.25 * wall, f"the parent used {cpu:.2f} s of CPU in {wall:.2f} s"
 
 
-def test_killed_collection_resumes_keeping_every_transition_once(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_killed_collection_resumes_keeping_every_transition_once(tmp_path, workers):
     out = tmp_path / "ds"
     size = 600
     cmd = [sys.executable, str(ROOT / "recipes" / "collect.py"), "--preset=cpu", f"--out={out}", f"--size={size}",
-           "--progress=false", "--sheet_transitions=0"]
+           "--progress=false", "--sheet_transitions=0", f"--workers={workers}"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     length_file = out / "storage" / "storage_metadata.json"
