@@ -3,9 +3,10 @@ one process alone, then in two processes at once (one thread each), as a ratio o
 
 A ratio near 1.0 means the two cores are independent for that kind of work; near 2.0 means the two
 processes share one core's resources (SMT siblings on the host, or a host that time-slices the two
-vCPUs) or, for the memory kernel, its bandwidth. Two collection or evaluation workers cannot beat
-1 / ratio of the ideal 2x on the kernel that resembles their work (the physical fold: Warp's CPU
-kernels and lavapipe's rasteriser, mostly compute on small arrays).
+vCPUs) or, for the memory kernel, its bandwidth. The ratios change with the host's load, so they
+hint at what two workers can reach rather than bound it: two physical-fold workers have reached
+1.91x one worker (`benchmarks/sapien_cloth_speed.py --parallel=2`) on a machine where this script
+had measured 1.32 for the scalar kernel.
 
     python benchmarks/core_scaling.py            # every kernel, ~1 min
     python benchmarks/core_scaling.py --seconds 5
