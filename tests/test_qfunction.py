@@ -27,6 +27,37 @@ def test_fcn_keeps_the_input_resolution(size):
 _REACH = 56
 
 
+@pytest.mark.parametrize("fast", [False, True])
+def test_projecting_before_the_last_upsampling_gives_the_paper_order_maps(fast):
+    """The forward pass projects the 32 features to the heatmap before the last x2 upsampling (the
+    cheaper order); the maps are those of upsampling the features first and projecting after, on the
+    fp32 path and under bf16 autocast (whose head runs in fp32 either way). The head's bias is set so
+    that the sum of the bilinear weights matters."""
+    torch.manual_seed(3)
+    net = FCNLayers(out_channels=2).eval()
+    with torch.no_grad():
+        net.head.bias.fill_(0.7)
+    x = torch.rand(3, 6, 184, 187) - 0.5
+
+    def paper_order(x):
+        h, w = x.shape[-2:]
+        x = torch.nn.functional.pad(x, (0, -w % 8, 0, -h % 8), mode="replicate")
+        for conv in net.encoder:
+            x = torch.relu(conv(x))
+        for conv in net.decoder:
+            x = torch.relu(conv(torch.nn.functional.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)))
+        with torch.autocast("cpu", enabled=False):
+            x = torch.nn.functional.interpolate(x.float(), scale_factor=2.0, mode="bilinear", align_corners=False)
+            return net.head(x)[..., :h, :w]
+
+    if fast:
+        x = x.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast):
+        out, ref = net(x), paper_order(x)
+    assert out.dtype == ref.dtype == torch.float32 and out.shape == (3, 2, 184, 187)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+
+
 @pytest.mark.parametrize("size", [184, 187])
 def test_shifting_the_content_by_8_px_shifts_the_map_by_exactly_8_px(size):
     """The heatmaps are aligned with the image everywhere, not stretched toward one side: a shift by

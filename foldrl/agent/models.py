@@ -3,7 +3,8 @@
 Encoder: 4 convolutions of 32 filters 5x5, strides 2, 2, 2, 1 (ReLU). Decoder: 2 convolutions of
 32 filters 3x3 interleaved with x2 bilinear upsampling, a third upsampling, then a 1x1 projection to
 ``out_channels`` heatmaps (the paper does not name its output layer; a 1x1 projection is the
-minimal one). The strides make the output exactly as large as an input whose sides are multiples
+minimal one). The projection and the third upsampling commute, and the forward pass projects first:
+it then upsamples ``out_channels`` maps at full size instead of 32 feature maps. The strides make the output exactly as large as an input whose sides are multiples
 of 8, and heatmap pixel k then reads the features of input pixel k. Other inputs are padded at the
 bottom and right (edge pixels repeated) to the next multiple of 8 and the heatmaps cropped back:
 resizing them instead would stretch each map against the image by up to 8/S, a position-dependent
@@ -66,12 +67,14 @@ class FCNLayers(nn.Module):
         for conv in self.decoder:
             x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
             x = F.relu(conv(x))
-        # the last upsampling and the head in fp32 even under bf16 autocast: bf16 keeps 8 bits of
+        # the head and the last upsampling in fp32 even under bf16 autocast: bf16 keeps 8 bits of
         # mantissa, so Q-values near 1 would fall on steps of 1/128 and tie over dozens of pixels at
-        # the max, a tie the greedy pick would break by raster order, centimetres off the peak
+        # the max, a tie the greedy pick would break by raster order, centimetres off the peak.
+        # The 1x1 head is affine and bilinear weights sum to one, so projecting before the last
+        # upsampling gives the same maps and upsamples out_channels maps instead of 32
         with torch.autocast(x.device.type, enabled=False):
-            x = F.interpolate(x.to(self.head.weight.dtype), scale_factor=2.0, mode="bilinear", align_corners=False)
-            return self.head(x)[..., :h, :w]
+            x = self.head(x.to(self.head.weight.dtype))
+            return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)[..., :h, :w]
 
 
 class FoldFCN(TensorDictModule):
