@@ -192,9 +192,10 @@ class GridGeometry:
         or are zero (``padding="zeros"``, for masks). With ``window`` (a
         :class:`~foldrl.agent.qfunction.CanvasWindow`) only each canvas's window is sampled:
         ``[B, C, window.height, window.width]``."""
-        grid = self.sampling_grid(scale, device=images.device)[torch.as_tensor(rot, device=images.device)]
-        if window is not None:
-            grid = window.take(grid.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        grids = self.sampling_grid(scale, device=images.device)
+        rot = torch.as_tensor(rot, device=images.device)
+        # a window's sampling points are gathered from the table directly, never the whole canvas's
+        grid = grids[rot] if window is None else window.gather(grids, rot)
         grid = grid.to(images.device, images.dtype)
         return torch.nn.functional.grid_sample(images, grid, mode=mode, padding_mode=padding, align_corners=False)
 

@@ -88,22 +88,22 @@ class CanvasWindow:
             windows.append(cls(items, rows[items], cols[items], int(k // (size + 1)), int(k % (size + 1))))
         return windows
 
-    def _index(self):
-        device = self.rows.device
-        k = torch.arange(len(self.items), device=device)[:, None, None]
-        r = (self.rows[:, None] + torch.arange(self.height, device=device))[:, :, None]
-        c = (self.cols[:, None] + torch.arange(self.width, device=device))[:, None, :]
-        return k, r, c
+    def _origins(self) -> list[tuple[int, int]]:
+        return list(zip(self.rows.tolist(), self.cols.tolist()))
 
-    def take(self, canvases: torch.Tensor) -> torch.Tensor:
-        """The window's canvases ``[K, C, S, S]`` (already restricted to ``items``) -> ``[K, C, height, width]``."""
-        k, r, c = self._index()
-        return canvases[k, :, r, c].permute(0, 3, 1, 2)
+    def gather(self, table: torch.Tensor, which: torch.Tensor) -> torch.Tensor:
+        """The window's pixels of ``table[which[k]]`` for a channels-last ``table [N, S, S, C]``:
+        ``[K, height, width, C]`` (the sampling points of each canvas's window). One slice per
+        window: far cheaper than one advanced-indexing gather over all of them."""
+        h, w = self.height, self.width
+        return torch.stack([table[k, r : r + h, c : c + w] for k, (r, c) in zip(which.tolist(), self._origins())])
 
     def paste(self, windows: torch.Tensor, out: torch.Tensor) -> None:
         """Write ``windows [K, C, height, width]`` into the batch's canvases ``out [N, C, S, S]``."""
-        _, r, c = self._index()
-        out[self.items[:, None, None], :, r, c] = windows.permute(0, 2, 3, 1).to(out.dtype)
+        h, w = self.height, self.width
+        windows = windows.to(out.dtype)
+        for k, (item, (r, c)) in enumerate(zip(self.items.tolist(), self._origins())):
+            out[item, :, r : r + h, c : c + w] = windows[k]
 
 
 @dataclass
@@ -193,8 +193,8 @@ class PixelQ(TensorDictModuleBase):
         """The network's heatmaps of canvases ``[B, 6, S, S]`` (fp32 out, whatever ran inside)."""
         if not self.fast:
             return self._heatmaps(x)
-        with torch.autocast(x.device.type, dtype=torch.bfloat16):
-            return self._heatmaps(x.contiguous(memory_format=torch.channels_last)).float()
+        with torch.autocast(x.device.type, dtype=torch.bfloat16):  # one copy: bf16 and channels_last at once
+            return self._heatmaps(x.to(dtype=torch.bfloat16, memory_format=torch.channels_last)).float()
 
     def _heatmaps(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(TensorDict({"q_input": x}, batch_size=x.shape[:1]))["q_heatmaps"]
