@@ -3,9 +3,10 @@
 Encoder: 4 convolutions of 32 filters 5x5, strides 2, 2, 2, 1 (ReLU). Decoder: 2 convolutions of
 32 filters 3x3 interleaved with x2 bilinear upsampling, a third upsampling, then a 1x1 projection to
 ``out_channels`` heatmaps (the paper does not name its output layer; a 1x1 projection is the
-minimal one). The projection and the third upsampling commute, and the forward pass projects first:
-it then upsamples ``out_channels`` maps at full size instead of 32 feature maps. The strides make the output exactly as large as an input whose sides are multiples
-of 8, and heatmap pixel k then reads the features of input pixel k. Other inputs are padded at the
+minimal one). The projection and the third upsampling commute, and the forward pass projects
+first: it then upsamples ``out_channels`` maps at full size instead of 32 feature maps. The
+strides make the output exactly as large as an input whose sides are multiples of 8, and heatmap
+pixel k then reads the features of input pixel k. Other inputs are padded at the
 bottom and right (edge pixels repeated) to the next multiple of 8 and the heatmaps cropped back:
 resizing them instead would stretch each map against the image by up to 8/S, a position-dependent
 offset that convolutions cannot learn. :class:`~foldrl.agent.action_grid.GridGeometry` makes every canvas
