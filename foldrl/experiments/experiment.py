@@ -209,8 +209,8 @@ def experiment_main(argv=None, prog: str = "recipes/experiment.py", defaults: di
         base = apply_overrides(ExperimentConfig(), defaults or {})
         cfg = parse_config(base, argv, PRESETS, prog=prog, preset_help=PRESET_HELP, fixed=EXPERIMENT_FIXED)
         if cfg.collect.env.resolution >= 200 and cfg.train.steps >= 20000 and cfg.method in LEARNED_METHODS:
-            print(f"note: the paper's scale ({cfg.collect.env.resolution} px, {cfg.train.steps} steps) trains for ~34 h on "
-                  "a 2-core CPU; --preset=cpu takes ~20 min, --preset=tiny ~30 s (--help lists the presets)", file=sys.stderr)
+            print(f"note: the paper's scale ({cfg.collect.env.resolution} px, {cfg.train.steps} steps) trains for ~8 h on "
+                  "a 2-core CPU with bf16; --preset=cpu takes ~20 min, --preset=tiny ~30 s (--help lists the presets)", file=sys.stderr)
         run_experiment(cfg)
 
     return run_recipe(body)
