@@ -238,14 +238,6 @@ class FoldEnv(EnvBase, abc.ABC):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def rng_state(self) -> dict:
-        """The state of the env's random generator (resets, jitter), as plain JSON-able data."""
-        return self._rng.bit_generator.state
-
-    def set_rng_state(self, state: dict) -> None:
-        """Continue the env's random generator from :meth:`rng_state` (a resumed evaluation)."""
-        self._rng.bit_generator.state = state
-
     def _observation(self, status: FoldStatus) -> tuple[TensorDict, bool]:
         pixels = np.ascontiguousarray(self._render())
         mask = self._fabric_mask(pixels)

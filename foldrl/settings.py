@@ -157,8 +157,9 @@ class EvalConfig:
     max_folds: int = 5  # folds per trial at most; a trial stops at success
     goals: tuple[str, ...] = ()  # empty: every goal of the library
     baselines: tuple[str, ...] = BASELINES  # evaluated beside the policy: random, oracle, grid_oracle (empty: none)
-    seed: int = 0  # the trials' jittered starts and the random baseline (the final tables use 0)
+    seed: int = 0  # the trials' jittered starts and the random baseline, seeded per trial (the final tables use 0)
     progress: bool = True  # show progress bars
+    workers: int = 1  # processes running whole trials, each with its own env (the results do not depend on it)
 
 
 @dataclass
@@ -295,12 +296,12 @@ PRESETS = {
     # the main job (./run.sh), sized for a 2-core CPU (< 30 min there): the committed 300-fold physical
     # dataset (complete, so nothing is collected), 1000 steps of the scaled FCN-DQN with the CQL term on
     # two threads, and the two goals it learns first on the learning curve (docs/results/learning_curve_
-    # sapien_64px/), 6 trials each beside the random policy and the grid oracle.
+    # sapien_64px/), 6 trials each beside the random policy and the grid oracle, on two evaluation workers.
     "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 300,
                "collect.out": "datasets/random_sapien_64px_300", "train.steps": 1000, "train.early_stop_loss": 0.0,
                "train.cql_weight": 0.3, "train.cql_temperature": 0.1, "train.cql_other_bins": 3, "train.threads": 2,
                "eval.trials": 6, "eval.max_folds": 4, "eval.goals": ("small_inward", "double_inward"),
-               "eval.baselines": ("random", "grid_oracle"), "fine_grid": False, "ablation": False},
+               "eval.baselines": ("random", "grid_oracle"), "eval.workers": 2, "fine_grid": False, "ablation": False},
     "tiny": {"collect.env.resolution": 32, "collect.size": 40, "train.steps": 20, "train.checkpoint_every": 10,
              "eval.trials": 2, "eval.max_folds": 2, "eval.goals": ("triangle", "small_inward")},
 }

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
             raise ConfigError("--checkpoint=PATH is required")
         if tuple(cfg.eval.goals) == ("paper",):
             cfg.eval.goals = PAPER_GOALS
-        check_eval(cfg.eval)
+        check_eval(cfg.eval, cfg.env)
         check_output_folder(cfg.out)
         check_eval(EvalConfig(goals=cfg.test_goals))
         grid = cfg.grid.make()
@@ -67,11 +67,11 @@ def main(argv=None) -> int:
             fine = q.with_grid(TEST_GRID)
             test_policies = {nets[0][0]: policies[nets[0][0]], _name(fine, TEST_GRID): greedy_policy(fine)}
         if cfg.eval.baselines:
-            policies |= baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, cfg.eval.baselines)
-        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=Path(cfg.out) / "trials")
+            policies |= baseline_policies(grid, cfg.centre_bias, cfg.eval.baselines)
+        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=Path(cfg.out) / "trials", env_cfg=cfg.env)
         if test_policies:
             extra = evaluate_methods(env, test_policies, EvalConfig(**{**vars(cfg.eval), "goals": cfg.test_goals}),
-                                     journal_dir=Path(cfg.out) / "trials" / "test_goals")
+                                     journal_dir=Path(cfg.out) / "trials" / "test_goals", env_cfg=cfg.env)
             for name, res in extra.items():
                 methods[name] = {**methods.get(name, {}), **res}
         header = (f"`{cfg.checkpoint}`" + (f" and `{cfg.ablation_checkpoint}`" if cfg.ablation_checkpoint else "")

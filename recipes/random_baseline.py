@@ -27,11 +27,11 @@ def main(argv=None) -> int:
         cfg = parse_config(RandomBaselineConfig(), argv, prog="recipes/random_baseline.py")
         if not cfg.eval.baselines:
             raise ConfigError(f"--eval.baselines is empty: choose one or more of {','.join(BASELINES)}")
-        check_eval(cfg.eval)
+        check_eval(cfg.eval, cfg.env)
         check_output_folder(cfg.out)
         env = eval_env(cfg.env, cfg.eval)
-        policies = baseline_policies(env, cfg.grid.make(), cfg.centre_bias, cfg.eval.seed, cfg.eval.baselines)
-        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=Path(cfg.out) / "trials")
+        policies = baseline_policies(cfg.grid.make(), cfg.centre_bias, cfg.eval.baselines)
+        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=Path(cfg.out) / "trials", env_cfg=cfg.env)
         header = (f"Baselines ({', '.join(cfg.eval.baselines)}) on `{cfg.env.backend}` at {cfg.env.resolution} px, grid "
                   f"{cfg.grid.rotations}x{len(cfg.grid.scales)}, {cfg.eval.trials} trials per goal, up to {cfg.eval.max_folds} folds.")
         print(header + "\n\n" + write_report(methods, Path(cfg.out), header))

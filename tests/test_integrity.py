@@ -215,9 +215,10 @@ def test_a_killed_evaluation_continues_after_its_last_finished_trial_with_the_sa
     assert lines(journal) == lines(tmp_path / "straight" / "trials" / "random.jsonl")  # each trial once, identical
 
 
-def test_an_interrupted_evaluation_exits_130_keeping_its_finished_trials(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_interrupted_evaluation_exits_130_keeping_its_finished_trials(tmp_path, workers):
     journal = tmp_path / "e" / "trials" / "random.jsonl"
-    args = [sys.executable, *_baseline_args(tmp_path / "e")]
+    args = [sys.executable, *_baseline_args(tmp_path / "e", f"--eval.workers={workers}")]
     proc = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for_rows(journal, 3, proc)
     proc.send_signal(signal.SIGINT)

@@ -16,7 +16,9 @@ from envs import ResetMode, make_env, reset_request
 from envs.goals import Fold
 from envs.newton_cloth import ClothConfig
 from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
+from foldrl.evaluation.comparison import baseline_policies, check_eval, eval_env, evaluate_methods
 from foldrl.evaluation.protocol import OracleProgramPolicy, evaluate_policy, results_table, snap_fold
+from foldrl.settings import CENTRE_BIAS, EnvConfig, EvalConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, WANDB_MODE="disabled", PYTHONUNBUFFERED="1")
@@ -29,7 +31,7 @@ def _run(args, timeout=600):
 
 def test_oracle_reaches_every_goal_under_the_protocol():
     env = make_env("ideal", resolution=64, seed=0)
-    res = evaluate_policy(env, lambda goal: OracleProgramPolicy(env, goal), trials=10, progress=False)
+    res = evaluate_policy(env, lambda goal, env: OracleProgramPolicy(env, goal), trials=10, progress=False)
     table = results_table({"oracle": res})
     print("\n" + table)
     for goal, ev in res.items():
@@ -54,11 +56,43 @@ def test_the_grid_oracle_acts_on_its_grid_and_reaches_what_the_grid_can_make():
         assert torch.equal(td["action"], policy.actions[0])
     counts = {
         name: {g: ev.success_count for g, ev in evaluate_policy(
-            env, lambda goal, grid=grid: OracleProgramPolicy(env, goal, grid), goals=goals, trials=5, progress=False).items()}
+            env, lambda goal, env, grid=grid: OracleProgramPolicy(env, goal, grid), goals=goals, trials=5, progress=False).items()}
         for name, grid in (("8x3", TRAIN_GRID), ("16x5", TEST_GRID))
     }
     assert counts["8x3"] == {"small_inward": 5, "four_corners_inward": 5, "double_straight": 5, "edge_22deg": 0}, counts
     assert counts["16x5"] == {g: 5 for g in goals}, counts
+
+
+def _iou_curves(env_cfg, policies, workers, goals, trials=3, max_folds=2):
+    cfg = EvalConfig(trials=trials, max_folds=max_folds, goals=goals, baselines=(), progress=False, workers=workers)
+    env = eval_env(env_cfg, cfg)
+    try:
+        return {m: {g: ev.iou for g, ev in res.items()} for m, res in evaluate_methods(env, policies, cfg, env_cfg=env_cfg).items()}
+    finally:
+        env.close()
+
+
+def test_each_trial_is_seeded_on_its_own_so_workers_and_other_goals_do_not_change_it():
+    """Two worker processes give every trial's IoU curve exactly as one process does, and a goal
+    evaluated alone gets the same trials as beside other goals."""
+    env_cfg = EnvConfig(backend="ideal", resolution=32)
+    policies = baseline_policies(TRAIN_GRID, CENTRE_BIAS, ("random", "grid_oracle"))
+    one = _iou_curves(env_cfg, policies, 1, ("small_inward", "triangle"))
+    assert _iou_curves(env_cfg, policies, 2, ("small_inward", "triangle")) == one
+    alone = _iou_curves(env_cfg, policies, 1, ("triangle",))
+    assert alone["random"]["triangle"] == one["random"]["triangle"]
+    assert alone["grid_oracle"]["triangle"] == one["grid_oracle"]["triangle"]
+    assert len({tuple(curve) for curve in one["random"]["triangle"]}) == 3  # each trial its own start and folds
+
+
+def test_workers_are_refused_what_they_cannot_run_before_any_trial():
+    env_cfg = EnvConfig(backend="ideal", resolution=32)
+    with pytest.raises(ValueError, match="the policy 'mine' cannot be sent there"):
+        _iou_curves(env_cfg, {"mine": lambda goal, env: OracleProgramPolicy(env, goal)}, 2, ("triangle",))
+    with pytest.raises(ValueError, match="--eval.workers=2: the hardware backend has one robot"):
+        check_eval(EvalConfig(workers=2), EnvConfig(backend="hardware"))
+    with pytest.raises(ValueError, match="--eval.workers must be >= 1, got 0"):
+        check_eval(EvalConfig(workers=0))
 
 
 def test_snap_fold_rounds_the_angle_then_keeps_the_crease():
@@ -74,7 +108,7 @@ def test_the_oracle_places_its_program_on_the_towel_where_it_lies():
     (``tests/test_goals_and_success.py``); the oracle reads the towel's pose from the first observation."""
     env = make_env("ideal", resolution=64, seed=0, flat_jitter_deg=4.0, flat_jitter_m=0.008)
     goals = ["four_corners_centre", "double_triangle"]
-    res = evaluate_policy(env, lambda goal: OracleProgramPolicy(env, goal), goals=goals, trials=10, progress=False)
+    res = evaluate_policy(env, lambda goal, env: OracleProgramPolicy(env, goal), goals=goals, trials=10, progress=False)
     assert {goal: ev.success_count for goal, ev in res.items()} == {goal: 10 for goal in goals}
 
 

@@ -341,3 +341,25 @@ def test_bad_cloth_settings_are_refused_by_name(setting):
     (name, value), = setting.items()
     with pytest.raises(ValueError, match=f"{name} must .*{value!r}"):
         ClothConfig(**setting)
+
+
+def test_two_evaluation_workers_fold_each_trial_as_one_process_does():
+    """Whole trials on two spawned workers, each with its own simulator, give the IoU after every
+    fold bit for bit as one process running them in order: a trial depends on its seed alone."""
+    from foldrl.agent.action_grid import TRAIN_GRID
+    from foldrl.evaluation.comparison import baseline_policies, eval_env, evaluate_methods
+    from foldrl.settings import CENTRE_BIAS, EnvConfig, EvalConfig
+
+    env_cfg = EnvConfig(backend="sapien", resolution=RES)
+    policies = baseline_policies(TRAIN_GRID, CENTRE_BIAS, ("random", "grid_oracle"))
+    curves = {}
+    for workers in (1, 2):
+        cfg = EvalConfig(trials=2, max_folds=1, goals=("small_inward",), baselines=(), progress=False, workers=workers)
+        env = eval_env(env_cfg, cfg)
+        try:
+            res = evaluate_methods(env, policies, cfg, env_cfg=env_cfg)
+        finally:
+            env.close()
+        curves[workers] = {m: [ev.iou for ev in r.values()] for m, r in res.items()}
+    assert curves[2] == curves[1]
+    assert curves[1]["random"][0][0] != curves[1]["random"][0][1]  # the two trials fold differently

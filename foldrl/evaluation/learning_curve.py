@@ -5,6 +5,8 @@ evaluated under the protocol, beside the baselines, as a table and a plot of suc
 run in ``cfg.runs`` on the same goal images and trial seed, and the baselines once. Each result is
 written as it finishes (``<out>/<run>/step_<k>.json``, ``<out>/baselines/<name>.json``), so an
 interrupted curve resumes where it stopped and a longer training run only adds its new snapshots.
+Each result records how its trials were seeded (``starts``); a folder holding results of the earlier
+seeding (one random stream through all trials) is refused new ones, so a curve never mixes the two.
 The goal images are made once and kept in ``<out>/goal_images.npz`` (on the physical backend every
 goal costs real folds), refused when the env settings differ.
 
@@ -40,11 +42,20 @@ from foldrl.agent.policies import GreedyFoldPolicy
 from foldrl.agent.qfunction import PixelQ
 from foldrl.agent.training import ACT_COMPUTE_CHOICES, load_q
 from foldrl.config import check_output_folder, config_to_dict
-from foldrl.evaluation.comparison import BASELINES, baseline_policies, eval_env, evaluate_methods
+from foldrl.evaluation.comparison import (
+    BASELINES,
+    baseline_policies,
+    check_eval,
+    eval_env,
+    evaluate_methods,
+    greedy_policy,
+)
 from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.settings import CurveConfig, EvalConfig
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
+
+STARTS = "trial_seed"  # how the trials' starts are seeded (protocol.trial_seed), recorded with each result
 
 
 def snapshot_steps(run: Path) -> dict[int, Path]:
@@ -189,6 +200,14 @@ def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str
     return images
 
 
+def _refuse_other_starts(out: Path) -> None:
+    """New points join a curve only if its earlier ones were seeded the same way (``STARTS``)."""
+    for path in sorted(out.glob("*/step_*.json")) + sorted(out.glob("baselines/*.json")):
+        if json.loads(path.read_text()).get("starts") != STARTS:
+            raise ValueError(f"{path} was evaluated with the earlier trial starts (one random stream through all "
+                             f"trials, not seeded per trial); evaluate into another --out")
+
+
 def _dataset_of(snapshot: Path) -> str:
     """The dataset a snapshot was trained on, as its checkpoint records it."""
     return load_checkpoint(snapshot)["meta"]["dataset"]
@@ -213,6 +232,7 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
     if cfg.compute not in ACT_COMPUTE_CHOICES:
         raise ValueError(f"--compute must be one of {ACT_COMPUTE_CHOICES}, got {cfg.compute!r}")
     check_device(cfg.device)
+    check_eval(cfg.eval, cfg.env)
     return runs, goals
 
 
@@ -232,13 +252,15 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     if not snapshots and not baselines:
         _saved_goal_images(cfg, goals, out)  # other settings are refused here too
         return write_curve(out, goals)
+    _refuse_other_starts(out)
     env = eval_env(cfg.env, cfg.eval)
     try:
         images = _goal_images(env, cfg, goals, out)
         eval_cfg = EvalConfig(**{**config_to_dict(cfg.eval), "goals": tuple(goals)})
 
         def evaluate(name, make):
-            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images, journal_dir=out / "trials")[name]
+            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images, journal_dir=out / "trials",
+                                    env_cfg=cfg.env)[name]
 
         grid = None
         for run, step, path in snapshots:
@@ -247,7 +269,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                 raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
             grid = q.grid
             method = "scaled" if q.scaled else "noscale"
-            res = evaluate(f"{method} step {step}", lambda goal, q=q: GreedyFoldPolicy(q))
+            res = evaluate(f"{method} step {step}", greedy_policy(q))
             ranks, rows, titles = {}, [], []
             for g in goals:
                 ranks[g], pictures = oracle_rank(q, env, g, images[g])
@@ -257,15 +279,16 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                            "goal"]
             save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
             _write_json(out / run.name / f"step_{step}.json", {"run": str(run), "method": method, "step": step,
-                                                               "trials": cfg.eval.trials, "successes": _counts(res),
+                                                               "trials": cfg.eval.trials, "starts": STARTS,
+                                                               "successes": _counts(res),
                                                                "diagnostic": ranks,
                                                                "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
         for name in baselines:
             if grid is None:  # the first run's grid; without runs, the training grid (8 x 3)
                 grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid if runs else TRAIN_GRID
-            make = baseline_policies(env, grid, cfg.centre_bias, cfg.eval.seed, (name,))[name]
+            make = baseline_policies(grid, cfg.centre_bias, (name,))[name]
             _write_json(out / "baselines" / f"{name}.json",
-                        {"method": name, "trials": cfg.eval.trials, "successes": _counts(evaluate(name, make))})
+                        {"method": name, "trials": cfg.eval.trials, "starts": STARTS, "successes": _counts(evaluate(name, make))})
     finally:
         env.close()
     return write_curve(out, goals)

@@ -6,9 +6,14 @@ runs the policy for up to ``max_folds`` folds (default 5: every library goal nee
 stopping at success (the env's calibrated measure). Recorded: successes, the IoU after every
 fold, and the frames and folds of each trial (for GIFs).
 
-With a ``journal`` (a JSON-lines file), every finished trial is written as it ends, with the
-state of the env's and the policy's random generators; a rerun with the same settings replays the
-journal and continues with the next trial, giving the results an uninterrupted run would have given.
+Each trial is seeded on its own (:func:`trial_seed`: the evaluation seed, the goal, the trial's
+index), so trial k of a goal starts from the same jittered towel for every method, in any subset of
+goals, and the results do not depend on how many worker processes run the trials
+(``workers``: whole trials on other processes, each with its own env).
+
+With a ``journal`` (a JSON-lines file), every finished trial is written as it ends; a rerun with
+the same settings replays the journal and runs only the trials it lacks, giving the results an
+uninterrupted run would have given.
 
 Policies: anything that writes ``action`` from a fold-env tensordict -- the greedy Q policy, the
 random data-collection policy, or :class:`OracleProgramPolicy`, which replays the goal's own fold
@@ -18,11 +23,14 @@ upper bound of a learned policy on that grid).
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import json
 import math
+import multiprocessing
 import os
+import pickle
+import signal
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +47,7 @@ from foldrl.agent.action_grid import ActionGrid, GridGeometry
 from foldrl.interrupts import StepBoundary
 
 __all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "TrialJournal", "goal_images", "evaluate_policy",
+           "evaluate_policies", "run_trial", "trial_seed",
            "images_fingerprint", "policy_fingerprint", "pad_iou_curves", "results_table"]
 
 
@@ -148,14 +157,13 @@ class TrialJournal:
 
 
 def policy_fingerprint(policy) -> str:
-    """A short digest of what a policy is: its class, parameters and buffers, and the state of its
-    random generator (so a random policy's seed counts)."""
+    """A short digest of what a policy is: its class, parameters and buffers (a random generator is
+    seeded per trial, so its state is not part of it)."""
     h = hashlib.blake2b(digest_size=8)
     h.update(type(policy).__name__.encode())
     for key, value in policy.state_dict().items() if hasattr(policy, "state_dict") else ():
         h.update(key.encode())
         h.update(value.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
-    h.update((_generator_state(policy) or "").encode())
     return h.hexdigest()
 
 
@@ -174,14 +182,11 @@ def _json_or_none(line: str):
         return None
 
 
-def _generator_state(policy) -> str | None:
-    gen = getattr(policy, "generator", None)
-    return base64.b64encode(gen.get_state().numpy().tobytes()).decode() if isinstance(gen, torch.Generator) else None
-
-
-def _set_generator_state(policy, state: str | None) -> None:
-    if state is not None:
-        policy.generator.set_state(torch.frombuffer(bytearray(base64.b64decode(state)), dtype=torch.uint8))
+def trial_seed(seed: int, goal: str, trial: int) -> int:
+    """The seed of one trial: its jittered start and the policy's random choices in it. A function of
+    the evaluation seed, the goal's name and the trial's index alone, so that a trial is the same
+    whatever else is evaluated, in whatever order, on however many workers."""
+    return int(np.random.SeedSequence([int(seed), zlib.crc32(goal.encode()), int(trial)]).generate_state(1)[0])
 
 
 def goal_images(env: FoldEnv, goals=None) -> dict[str, np.ndarray]:
@@ -190,9 +195,16 @@ def goal_images(env: FoldEnv, goals=None) -> dict[str, np.ndarray]:
     return {name: make_goal(env, name).pixels for name in list(goals or GOALS)}
 
 
-def evaluate_policy(
+def evaluate_policy(env: FoldEnv, make_policy, *, label: str = "", journal: TrialJournal | None = None,
+                    **kwargs) -> dict[str, GoalEvaluation]:
+    """One policy under the protocol: :func:`evaluate_policies` with ``{label: make_policy}``."""
+    journals = None if journal is None else {label: journal}
+    return evaluate_policies(env, {label: make_policy}, journals=journals, **kwargs)[label]
+
+
+def evaluate_policies(
     env: FoldEnv,
-    make_policy,
+    policies: dict,
     *,
     goals=None,
     trials: int = 10,
@@ -200,70 +212,92 @@ def evaluate_policy(
     seed: int = 0,
     keep_frames: int = 1,
     progress: bool = True,
-    label: str = "",
     goals_pixels: dict[str, np.ndarray] | None = None,
-    journal: TrialJournal | None = None,
-) -> dict[str, GoalEvaluation]:
-    """``make_policy(goal_name)`` -> a policy module (so the oracle can know its goal).
+    journals: dict[str, TrialJournal] | None = None,
+    workers: int = 1,
+    env_factory=None,
+) -> dict[str, dict[str, GoalEvaluation]]:
+    """Every trial of every policy: ``policies`` maps a method's name to ``make_policy(goal, env)`` ->
+    a policy module (so the oracle can know its goal), built afresh for each trial.
     ``goals_pixels``: the goal images from :func:`goal_images`, made here when not given.
-    ``journal``: where finished trials are kept, and read back on a rerun (module docstring)."""
+    ``journals``: per method, where finished trials are kept and read back on a rerun.
+    ``workers`` > 1 runs whole trials in that many processes, each with its own env from the
+    picklable ``env_factory()``; every trial is seeded by :func:`trial_seed`, so the results are the
+    same for any number of workers."""
     if trials < 1 or max_folds < 1:
         raise ValueError(f"trials and max_folds must be >= 1, got {trials!r} and {max_folds!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers!r}")
     names = list(goals or GOALS)
     if goals_pixels is None:
         goals_pixels = goal_images(env, names)
     missing = [n for n in names if n not in goals_pixels]
     if missing:
         raise ValueError(f"no goal image given for goal(s) {missing}")
-    env.set_seed(seed)
+    journals = journals or {}
+    finished: dict[tuple[str, str, int], tuple[dict, list | None]] = {}
+    todo = []
+    for method in policies:
+        journal = journals.get(method)
+        for name in names:
+            for trial in range(trials):
+                entry = journal.get(name, trial) if journal is not None else None
+                if entry is None:
+                    todo.append((method, name, trial))
+                else:
+                    finished[(method, name, trial)] = (entry, journal.frames(name, trial) if trial < keep_frames else None)
+    label = ", ".join(policies)
+    bar = tqdm(total=len(policies) * len(names) * trials, initial=len(finished), desc=f"evaluating {label}".strip(),
+               disable=not progress)
+
+    def keep(method: str, entry: dict, frames) -> None:
+        if method in journals:
+            journals[method].record(entry, frames)
+        finished[(method, entry["goal"], entry["trial"])] = (entry, frames)
+        bar.update()
+
+    try:
+        if workers == 1 or not todo:
+            for method, name, trial in todo:
+                with StepBoundary() as boundary:
+                    entry, frames = run_trial(env, policies[method], name, goals_pixels[name], trial, seed, max_folds,
+                                              trial < keep_frames, boundary)
+                keep(method, entry, frames)
+        else:
+            _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, workers, env_factory, keep)
+    finally:
+        bar.close()
     results = {}
-    resume_env = None  # the env's generator after the last journalled trial, applied before the next new one
-    bar = tqdm(total=len(names) * trials, desc=f"evaluating {label}".strip(), disable=not progress)
-    for name in names:
-        goal = goals_pixels[name]
-        policy = make_policy(name)
-        ev = GoalEvaluation(name, goal)
-        resume_policy = None
-        for trial in range(trials):
-            done = journal.get(name, trial) if journal is not None else None
-            if done is not None:
-                frames = journal.frames(name, trial) if trial < keep_frames else None
-                success, ious = bool(done["success"]), [float(v) for v in done["iou"]]
+    for method in policies:
+        results[method] = {}
+        for name in names:
+            ev = GoalEvaluation(name, goals_pixels[name])
+            for trial in range(trials):
+                entry, frames = finished[(method, name, trial)]
                 if frames is not None:
                     ev.frames.append(frames)
-                resume_env, resume_policy = done["env_rng"], done["policy_rng"]
-            else:
-                if resume_env is not None:
-                    env.set_rng_state(resume_env)
-                    resume_env = None
-                if resume_policy is not None:
-                    _set_generator_state(policy, resume_policy)
-                    resume_policy = None
-                success, ious, frames = _run_trial(env, policy, goal, max_folds, keep=trial < keep_frames)
-                if frames is not None:
-                    ev.frames.append(frames)
-                if journal is not None:
-                    journal.record({"goal": name, "trial": trial, "success": success, "iou": ious,
-                                    "env_rng": env.rng_state(), "policy_rng": _generator_state(policy)}, frames)
-            ev.successes.append(success)
-            ev.iou.append(ious)
-            ev.folds_used.append(len(ious) - 1)
-            bar.update()
-        results[name] = ev
-    bar.close()
+                ev.successes.append(bool(entry["success"]))
+                ev.iou.append([float(v) for v in entry["iou"]])
+                ev.folds_used.append(len(entry["iou"]) - 1)
+            results[method][name] = ev
     return results
 
 
-def _run_trial(env: FoldEnv, policy, goal: np.ndarray, max_folds: int, keep: bool):
-    """One trial from a jittered flat start: (success, IoU at the start and after each fold, frames or None).
-    Ctrl-C or SIGTERM ends it after the fold under way; the unfinished trial is not kept."""
-    with StepBoundary() as boundary:
-        return _trial(env, policy, goal, max_folds, keep, boundary)
-
-
-def _trial(env: FoldEnv, policy, goal: np.ndarray, max_folds: int, keep: bool, boundary: StepBoundary):
-    td = env.reset(reset_request(ResetMode.FLAT_JITTERED, goal))
-    boundary.check()
+def run_trial(env: FoldEnv, make_policy, goal: str, goal_pixels: np.ndarray, trial: int, seed: int, max_folds: int,
+              keep: bool, boundary: StepBoundary | None = None) -> tuple[dict, list[np.ndarray] | None]:
+    """Trial ``trial`` of ``goal`` from a jittered flat start: the env and the policy's random generator
+    (if it has one) seeded by :func:`trial_seed`, so that the trial does not depend on what the env did
+    before. Returns the journal entry (success, IoU at the start and after each fold) and the frames
+    when ``keep``. A signal caught by ``boundary`` ends it after the fold under way (not kept)."""
+    s = trial_seed(seed, goal, trial)
+    env.set_seed(s)
+    policy = make_policy(goal, env)
+    generator = getattr(policy, "generator", None)
+    if isinstance(generator, torch.Generator):
+        generator.manual_seed(s)
+    td = env.reset(reset_request(ResetMode.FLAT_JITTERED, goal_pixels))
+    if boundary is not None:
+        boundary.check()
     ious, frames, success = [float(td["iou"])], [], False
     for _ in range(max_folds):
         td = policy(td)
@@ -271,14 +305,58 @@ def _trial(env: FoldEnv, policy, goal: np.ndarray, max_folds: int, keep: bool, b
             row, col, angle, dist = td["action"].tolist()
             frames.append(draw_fold_arrow(upscale(td["pixels"].numpy()), env.camera, row, col, angle, dist))
         td = env.step(td)["next"]
-        boundary.check()
+        if boundary is not None:
+            boundary.check()
         ious.append(float(td["iou"]))
         if bool(td["success"]):
             success = True
             break
     if keep:
         frames.append(upscale(td["pixels"].numpy()))
-    return success, ious, frames if keep else None
+    return {"goal": goal, "trial": trial, "success": success, "iou": ious}, frames if keep else None
+
+
+_WORKER: dict = {}  # in an evaluation worker: its env
+
+
+def _start_worker(env_factory, threads: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent decides
+    torch.set_num_threads(threads)
+    _WORKER["env"] = env_factory()
+
+
+def _worker_trial(task) -> tuple[str, dict, list | None]:
+    method, make_policy, goal, goal_pixels, trial, seed, max_folds, keep = task
+    entry, frames = run_trial(_WORKER["env"], make_policy, goal, goal_pixels, trial, seed, max_folds, keep)
+    return method, entry, frames
+
+
+def _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, workers, env_factory, keep) -> None:
+    """``todo``'s trials on ``workers`` processes (spawned: the parent's simulator and renderer are not
+    fork-safe), each result kept as it arrives. On an interrupt or a worker's error the workers are
+    stopped; their unfinished trials are not kept."""
+    if env_factory is None:
+        raise ValueError(f"workers={workers} needs an env_factory: each worker builds its own env")
+    for method in dict.fromkeys(m for m, _, _ in todo):
+        try:
+            pickle.dumps(policies[method])
+        except Exception as e:
+            raise ValueError(f"--eval.workers={workers} runs trials in other processes, and the policy {method!r} "
+                             f"cannot be sent there ({e}); use --eval.workers=1") from None
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    tasks = [(m, policies[m], g, goals_pixels[g], t, seed, max_folds, t < keep_frames) for m, g, t in todo]
+    pool = multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)), _start_worker,
+                                                     (env_factory, max(1, cores // workers)))
+    try:
+        for method, entry, frames in pool.imap_unordered(_worker_trial, tasks):
+            keep(method, entry, frames)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
 
 
 def pad_iou_curves(curves, length: int | None = None) -> np.ndarray:

@@ -89,7 +89,7 @@ def check_experiment(cfg: ExperimentConfig, out: Path) -> None:
     """Refuse every setting that can be checked without work, before any file is written."""
     if cfg.method not in METHODS:
         raise ValueError(f"--method: unknown method {cfg.method!r}; choose from {list(METHODS)}")
-    check_eval(cfg.eval)
+    check_eval(cfg.eval, cfg.collect.env)
     check_output_folder(out)
     check_logger(cfg.train.logger)
     if cfg.method in LEARNED_METHODS:
@@ -162,8 +162,8 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         for name in BASELINES:
             if name in names:
                 grid = test_grid if name == "grid_oracle" else train_grid
-                policies |= baseline_policies(env, grid, cfg.collect.centre_bias, cfg.eval.seed, (name,))
-        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=out / "trials")
+                policies |= baseline_policies(grid, cfg.collect.centre_bias, (name,))
+        methods = evaluate_methods(env, policies, cfg.eval, journal_dir=out / "trials", env_cfg=cfg.collect.env)
         header = _header(cfg, data, trained, train_grid, test_grid)
         table = write_report(methods, out, header)
         if q is not None:
