@@ -1,3 +1,4 @@
+import functools
 import json
 import math
 import os
@@ -17,7 +18,7 @@ from envs.goals import Fold
 from envs.newton_cloth import ClothConfig
 from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
 from foldrl.evaluation.comparison import baseline_policies, check_eval, eval_env, evaluate_methods
-from foldrl.evaluation.protocol import OracleProgramPolicy, evaluate_policy, results_table, snap_fold
+from foldrl.evaluation.protocol import OracleProgramPolicy, evaluate_policies, evaluate_policy, results_table, snap_fold
 from foldrl.settings import CENTRE_BIAS, EnvConfig, EvalConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,6 +94,14 @@ def test_workers_are_refused_what_they_cannot_run_before_any_trial():
         check_eval(EvalConfig(workers=2), EnvConfig(backend="hardware"))
     with pytest.raises(ValueError, match="--eval.workers must be >= 1, got 0"):
         check_eval(EvalConfig(workers=0))
+
+
+def test_a_worker_whose_env_fails_stops_the_evaluation_with_its_error():
+    env = make_env("ideal", resolution=32, seed=0)
+    policies = baseline_policies(TRAIN_GRID, CENTRE_BIAS, ("grid_oracle",))
+    with pytest.raises(ValueError, match="unknown env backend 'nowhere'"):
+        evaluate_policies(env, policies, goals=["triangle"], trials=2, max_folds=1, progress=False, workers=2,
+                          env_factory=functools.partial(make_env, "nowhere"))
 
 
 def test_snap_fold_rounds_the_angle_then_keeps_the_crease():

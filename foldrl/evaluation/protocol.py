@@ -316,16 +316,20 @@ def run_trial(env: FoldEnv, make_policy, goal: str, goal_pixels: np.ndarray, tri
     return {"goal": goal, "trial": trial, "success": success, "iou": ious}, frames if keep else None
 
 
-_WORKER: dict = {}  # in an evaluation worker: its env
+_WORKER: dict = {}  # in an evaluation worker: its env factory, and its env once built
 
 
 def _start_worker(env_factory, threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent decides
     torch.set_num_threads(threads)
-    _WORKER["env"] = env_factory()
+    _WORKER["factory"] = env_factory
 
 
 def _worker_trial(task) -> tuple[str, dict, list | None]:
+    # the env is built by the first trial, not the pool's initializer: an error there would make the
+    # pool restart the worker for ever, while a trial's error reaches the parent
+    if "env" not in _WORKER:
+        _WORKER["env"] = _WORKER["factory"]()
     method, make_policy, goal, goal_pixels, trial, seed, max_folds, keep = task
     entry, frames = run_trial(_WORKER["env"], make_policy, goal, goal_pixels, trial, seed, max_folds, keep)
     return method, entry, frames
