@@ -284,7 +284,7 @@ class SweepConfig:
 PRESET_HELP = {
     "paper": "the paper's settings on the analytic env: 200 px, 300 folds, 20k steps (~8 h on a 2-core CPU with bf16)",
     "cpu": "the paper's comparison on the analytic env at 64 px: 300 folds, 1500 steps per method, 10 trials (~20 min)",
-    "sapien": "the main job (./run.sh): the committed 300 physical folds, 1000 steps with the CQL term, two goals (~23 min)",
+    "sapien": "the main job (./run.sh): the committed 300 physical folds, 1000 steps with the CQL term, two goals (19-34 min on the 2-core CPUs measured)",
     "tiny": "a smoke run of every stage on the analytic env: 40 folds, 20 steps, 2 trials (~30 s)",
 }
 PRESETS = {
