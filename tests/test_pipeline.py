@@ -255,7 +255,7 @@ def test_random_baseline_recipe_writes_its_table_and_names_bad_settings(tmp_path
 
 def test_the_tiny_preset_gives_the_reference_results_and_losses(tmp_path):
     """Refactors keep behaviour: the tiny preset's results.csv and both losses.csv equal the files in
-    tests/reference/tiny/, written by the code before the refactor of the recipes, configs and
+    tests/reference/tiny/ (the losses to 1e-4), written by the code before the refactor of the recipes, configs and
     logging, on the fp32 path (bf16, where a CPU has it, rounds differently). A deliberate change of
     the learner or the protocol rewrites them."""
     out, data = tmp_path / "tiny", tmp_path / "data"
@@ -263,5 +263,15 @@ def test_the_tiny_preset_gives_the_reference_results_and_losses(tmp_path):
     assert res.returncode == 0, res.stderr
     ref = ROOT / "tests" / "reference" / "tiny"
     assert (out / "results.csv").read_text() == (ref / "results.csv").read_text()
-    assert (out / "train" / "losses.csv").read_text() == (ref / "losses_scaled.csv").read_text()
-    assert (out / "train_noscale" / "losses.csv").read_text() == (ref / "losses_noscale.csv").read_text()
+    _assert_same_numbers(out / "train" / "losses.csv", ref / "losses_scaled.csv")
+    _assert_same_numbers(out / "train_noscale" / "losses.csv", ref / "losses_noscale.csv")
+
+
+def _assert_same_numbers(path: Path, ref: Path) -> None:
+    """The same csv as ``ref``: the same header and steps, the values to 1e-4 relative. The files keep 6
+    significant digits, and the thread count and the CPU's vector unit move a value's last digit
+    (measured: -0.0868241 against -0.086824 on two threads of an AVX2 CPU)."""
+    rows, expected = (p.read_text().splitlines() for p in (path, ref))
+    assert rows[0] == expected[0] and len(rows) == len(expected), (path, rows[0], len(rows), len(expected))
+    for row, exp in zip(rows[1:], expected[1:]):
+        assert [float(v) for v in row.split(",")] == pytest.approx([float(v) for v in exp.split(",")], rel=1e-4, abs=1e-6), (row, exp)
