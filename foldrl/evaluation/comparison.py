@@ -17,6 +17,7 @@ from envs.goals import GOALS
 from foldrl.agent.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.agent.qfunction import PixelQ
 from foldrl.evaluation.protocol import (
+    STARTS,
     GoalEvaluation,
     OracleProgramPolicy,
     TrialJournal,
@@ -114,10 +115,8 @@ def evaluate_methods(env, policies: dict, cfg: EvalConfig, goals_pixels: dict | 
         for name, make in policies.items():
             settings = {"method": name, "policy": policy_fingerprint(make(goals[0], env)), "goals": goals,
                         "goal_images": images_fingerprint({g: pictures[g] for g in goals}), "trials": cfg.trials,
-                        "max_folds": cfg.max_folds, "seed": cfg.seed, "starts": "trial_seed"}
+                        "max_folds": cfg.max_folds, "seed": cfg.seed, "starts": STARTS}
             journals[name] = TrialJournal(Path(journal_dir) / f"{name.replace(' ', '_')}.jsonl", settings)
-    if cfg.workers > 1 and env_cfg is None:
-        raise ValueError(f"--eval.workers={cfg.workers} needs the env's settings (env_cfg) to build the workers' envs")
     return evaluate_policies(env, policies, goals=goals, trials=cfg.trials, max_folds=cfg.max_folds, seed=cfg.seed,
                              progress=cfg.progress, goals_pixels=pictures, journals=journals, workers=cfg.workers,
                              env_factory=None if env_cfg is None else functools.partial(eval_env, env_cfg, cfg))

@@ -50,12 +50,10 @@ from foldrl.evaluation.comparison import (
     evaluate_methods,
     greedy_policy,
 )
-from foldrl.evaluation.protocol import GoalEvaluation, OracleProgramPolicy, goal_images
+from foldrl.evaluation.protocol import STARTS, GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.settings import CurveConfig, EvalConfig
 
 __all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
-
-STARTS = "trial_seed"  # how the trials' starts are seeded (protocol.trial_seed), recorded with each result
 
 
 def snapshot_steps(run: Path) -> dict[int, Path]:

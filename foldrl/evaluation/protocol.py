@@ -47,7 +47,7 @@ from foldrl.agent.action_grid import ActionGrid, GridGeometry
 from foldrl.interrupts import StepBoundary
 
 __all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "TrialJournal", "goal_images", "evaluate_policy",
-           "evaluate_policies", "run_trial", "trial_seed",
+           "evaluate_policies", "run_trial", "trial_seed", "STARTS",
            "images_fingerprint", "policy_fingerprint", "pad_iou_curves", "results_table"]
 
 
@@ -182,6 +182,9 @@ def _json_or_none(line: str):
         return None
 
 
+STARTS = "trial_seed"  # how trials are seeded (:func:`trial_seed`), recorded with journals and curve results
+
+
 def trial_seed(seed: int, goal: str, trial: int) -> int:
     """The seed of one trial: its jittered start and the policy's random choices in it. A function of
     the evaluation seed, the goal's name and the trial's index alone, so that a trial is the same
@@ -228,6 +231,8 @@ def evaluate_policies(
         raise ValueError(f"trials and max_folds must be >= 1, got {trials!r} and {max_folds!r}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers!r}")
+    if workers > 1 and env_factory is None:
+        raise ValueError(f"workers={workers} needs an env_factory: each worker builds its own env")
     names = list(goals or GOALS)
     if goals_pixels is None:
         goals_pixels = goal_images(env, names)
@@ -339,8 +344,6 @@ def _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, 
     """``todo``'s trials on ``workers`` processes (spawned: the parent's simulator and renderer are not
     fork-safe), each result kept as it arrives. On an interrupt or a worker's error the workers are
     stopped; their unfinished trials are not kept."""
-    if env_factory is None:
-        raise ValueError(f"workers={workers} needs an env_factory: each worker builds its own env")
     for method in dict.fromkeys(m for m, _, _ in todo):
         try:
             pickle.dumps(policies[method])
