@@ -15,6 +15,7 @@ import argparse
 import os
 import time
 
+from foldrl import env_workers
 from foldrl.agent.action_grid import TRAIN_GRID
 from foldrl.evaluation.comparison import baseline_policies, eval_env, evaluate_methods
 from foldrl.settings import CENTRE_BIAS, EnvConfig, EvalConfig
@@ -46,7 +47,7 @@ def main() -> None:
     parser.add_argument("--max_folds", type=int, default=2)
     args = parser.parse_args()
     env_cfg = EnvConfig(backend=args.backend, resolution=args.resolution)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = env_workers.cores()
     print(f"{args.backend} at {args.resolution} px, {cores} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')}; "
           f"random + grid oracle on {', '.join(args.goals)}, {args.trials} trials each, up to {args.max_folds} folds")
     rows = []

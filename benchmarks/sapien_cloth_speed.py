@@ -2,7 +2,7 @@
 
     python benchmarks/sapien_cloth_speed.py                       # the default settings and the levers
     python benchmarks/sapien_cloth_speed.py --variants=default    # one row
-    python benchmarks/sapien_cloth_speed.py --parallel=2          # also folds/hour with 2 envs (ParallelEnv)
+    python benchmarks/sapien_cloth_speed.py --parallel=2          # also folds/hour collecting on 2 workers
     python benchmarks/sapien_cloth_speed.py --random_folds=50     # also fold statuses of random folds per variant
     python benchmarks/sapien_cloth_speed.py --variants= --profile # only the solver's cost split by kernel
 
@@ -158,28 +158,25 @@ def kernel_profile(resolution: int, program: str = "double_triangle") -> dict[st
     return {g: (v[0], v[1]) for g, v in spent.items()}
 
 
-def parallel_rate(workers: int, resolution: int, shared_buffers: bool = False, folds_per_worker: int = 4) -> tuple[float, float]:
-    """Folds per hour of ``workers`` envs stepped together by TorchRL's ParallelEnv (random policy),
-    and the parent process's CPU time over the wall time meanwhile. ``shared_buffers`` is TorchRL's
-    default, whose parent spin-waits; otherwise the envs come from collection's :func:`parallel_envs`."""
-    import functools
+def collection_rate(workers: int, resolution: int, folds: int) -> tuple[float, dict]:
+    """Folds per hour of ``recipes/collect.py``'s random collection (soft resets every 5 folds) with
+    ``workers`` processes, starting the workers and building their envs included, into a temporary
+    folder; and the dataset's fold statuses."""
+    import tempfile
 
-    from torchrl.envs import ParallelEnv
+    from foldrl.config import parse_config
+    from foldrl.data.collection import collect
+    from foldrl.data.dataset import FoldDataset
+    from foldrl.settings import CollectConfig
 
-    from foldrl.agent.policies import RandomFoldPolicy
-    from foldrl.data.collection import parallel_envs
-
-    factories = [functools.partial(make_env, "sapien", resolution=resolution, seed=i) for i in range(workers)]
-    env = ParallelEnv(workers, factories) if shared_buffers else parallel_envs(factories)
-    policy = RandomFoldPolicy(seed=0)
-    td = env.reset()
-    td = env.step(policy(td))["next"]  # warm-up fold in every worker
-    t, cpu = time.perf_counter(), time.process_time()
-    for _ in range(folds_per_worker):
-        td = env.step(policy(td))["next"]
-    seconds, parent_cpu = time.perf_counter() - t, time.process_time() - cpu
-    env.close()
-    return workers * folds_per_worker * 3600 / seconds, parent_cpu / seconds
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = parse_config(CollectConfig(), [f"--out={tmp}/ds", "--env.backend=sapien", f"--env.resolution={resolution}",
+                                             f"--size={folds}", f"--workers={workers}", "--progress=false",
+                                             "--sheet_transitions=0"])
+        t = time.perf_counter()
+        collect(cfg)
+        seconds = time.perf_counter() - t
+        return folds * 3600 / seconds, FoldDataset.open(f"{tmp}/ds").status_counts()
 
 
 def random_fold_statuses(name: str, resolution: int, folds: int, seed: int) -> dict:
@@ -209,7 +206,8 @@ def main() -> None:
     parser.add_argument("--variants", default=",".join(LEVERS),
                         help=f"comma-separated, from {sorted(VARIANTS)}")
     parser.add_argument("--resolution", type=int, default=64)
-    parser.add_argument("--parallel", type=int, default=0, help="also measure folds/hour with this many envs")
+    parser.add_argument("--parallel", type=int, default=0, help="also time random collection on this many workers against one")
+    parser.add_argument("--collect_folds", type=int, default=20, help="folds of each --parallel collection")
     parser.add_argument("--profile", action="store_true", help="also split the solver's time by kernel")
     parser.add_argument("--random_folds", type=int, default=0,
                         help="also this many random folds per variant from soft resets: fold statuses (SIM_UNSTABLE...)")
@@ -255,17 +253,18 @@ def main() -> None:
             counts = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items(), key=lambda kv: -kv[1]))
             print(f"| {name} | {counts} | {r['seconds_per_fold']:.2f} |", flush=True)
     if args.parallel:
-        one, one_cpu = parallel_rate(1, args.resolution)
-        spun, spun_cpu = parallel_rate(args.parallel, args.resolution, shared_buffers=True)
-        many, many_cpu = parallel_rate(args.parallel, args.resolution)
+        folds = args.collect_folds
+        one, one_status = collection_rate(1, args.resolution, folds)
+        many, many_status = collection_rate(args.parallel, args.resolution, folds)
         print()
-        print(f"random folds per hour, {args.parallel} envs in worker processes (TorchRL ParallelEnv) against 1:")
+        print(f"random collection ({folds} folds, a soft reset every 5, seed 0), {args.parallel} workers against 1,"
+              " starting them included:")
         print()
-        print("| envs | parent | folds per hour | vs 1 env | parent's CPU time / wall time |")
+        print("| workers | folds per hour | 300 folds take | vs 1 worker | fold statuses |")
         print("|---|---|---|---|---|")
-        print(f"| 1 | blocks on the pipe | {one:.0f} | 1.00x | {one_cpu:.2f} |")
-        print(f"| {args.parallel} | spin-waits on shared buffers (TorchRL's default) | {spun:.0f} | {spun / one:.2f}x | {spun_cpu:.2f} |")
-        print(f"| {args.parallel} | blocks on the pipes (collection's) | {many:.0f} | {many / one:.2f}x | {many_cpu:.2f} |")
+        for n, rate, status in ((1, one, one_status), (args.parallel, many, many_status)):
+            counts = ", ".join(f"{k} {v}" for k, v in sorted(status.items(), key=lambda kv: -kv[1]))
+            print(f"| {n} | {rate:.0f} | {300 * 60 / rate:.1f} min | {rate / one:.2f}x | {counts} |")
 
 
 def print_table(rows: list[tuple[str, dict]], base: dict | None) -> None:

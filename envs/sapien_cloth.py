@@ -377,6 +377,9 @@ class SapienClothFoldEnv(FoldEnv):
         elif mode is ResetMode.FLAT_JITTERED:
             self.towel.reset_flat(*self._flat_pose(jittered=True))
         elif mode is ResetMode.SOFT:
+            # from the flat towel, so that the drop depends on the env's random state alone, not on the
+            # pile the episode before left (collection seeds each episode on its own)
+            self.towel.reset_flat(*self._flat_pose(jittered=False))
             try:
                 self._soft_reset()
             except _Stopped:

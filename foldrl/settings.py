@@ -43,6 +43,12 @@ class EnvConfig:
         if not (self.flat_jitter_deg >= 0 and self.flat_jitter_m >= 0):
             raise ValueError(f"flat jitter must be >= 0, got {self.flat_jitter_deg!r} deg and {self.flat_jitter_m!r} m")
 
+    def check_workers(self, workers: int, option: str) -> None:
+        """Refuse more than one worker process where the backend is one real robot (``option``: the
+        command-line flag that asked for them)."""
+        if self.backend == "hardware" and workers > 1:
+            raise ValueError(f"{option}={workers}: the hardware backend has one robot; use {option}=1")
+
     def make(self, **kwargs) -> FoldEnv:
         if self.backend == "hardware":
             kwargs.setdefault("server", self.server)
@@ -81,7 +87,7 @@ class CollectConfig:
     soft_reset_every: int = 5  # folds between resets
     reset: str = "soft"  # the reset: soft (grasp the centre, lift, drop: the paper's) or flat_jittered (the evaluation's flat start)
     centre_bias: float = CENTRE_BIAS  # direction bias of the random policy toward the workspace centre
-    workers: int = 1  # parallel envs (TorchRL ParallelEnv) when > 1
+    workers: int = 1  # processes running whole episodes, each with its own env (the dataset does not depend on it)
     sheet_transitions: int = 8  # transitions shown in <out>/transitions.png (0: no picture)
     progress: bool = True  # show a progress bar
 

@@ -69,3 +69,15 @@ class ServerProcess:
                 self.proc.wait(20)
             except subprocess.TimeoutExpired:
                 self.kill()
+
+
+def _refuse_to_start():
+    raise RuntimeError("this object cannot be unpickled in a worker")
+
+
+class UnstartableFactory:
+    """Pickles in the parent, but unpickling it (in a spawned worker's start) raises: a worker that
+    cannot start, as when the code it imports changed under a running job."""
+
+    def __reduce__(self):
+        return (_refuse_to_start, ())

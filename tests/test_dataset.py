@@ -1,4 +1,3 @@
-import functools
 import hashlib
 import json
 import os
@@ -12,10 +11,9 @@ from pathlib import Path
 import cv2
 import pytest
 import torch
-from torchrl.envs import Transform, TransformedEnv
 
 from foldrl.config import parse_config
-from foldrl.data.collection import collect, parallel_envs
+from foldrl.data.collection import collect
 from foldrl.data.dataset import DatasetSettingsError, FoldDataset, transition_checksums
 from foldrl.settings import COLLECT_PRESETS, CollectConfig
 
@@ -120,51 +118,60 @@ def test_a_resume_with_other_physics_is_named_and_each_sessions_physics_kept(tmp
     assert [s["physics"] for s in sessions] == [earlier, {}]  # the analytic env has no physics of its own
 
 
-def test_parallel_collection(tmp_path):
-    result = collect(_cfg(tmp_path / "ds", "--size=12", "--workers=2", "--sheet_transitions=0"))
-    assert result.transitions == 12
-    ds = FoldDataset.open(tmp_path / "ds")
-    assert len(set(_row_hashes(ds))) == 12
-    assert ds.metadata["sessions"][0]["physics"] == {}  # asked of the workers through the ParallelEnv
-    # a resume through the ParallelEnv compares the earlier session's physics too (asked of the workers)
+def test_two_workers_collect_the_dataset_one_does(tmp_path):
+    """Episodes are seeded one by one and written in order, so the worker count changes nothing on disk."""
+    hashes = {}
+    for workers in (1, 2):
+        result = collect(_cfg(tmp_path / f"ds{workers}", "--size=13", f"--workers={workers}", "--sheet_transitions=0"))
+        assert result.transitions == 13 and result.complete
+        ds = FoldDataset.open(tmp_path / f"ds{workers}")
+        hashes[workers] = _row_hashes(ds)
+        assert ds.metadata["sessions"][0]["physics"] == {}  # asked of a worker's env with two
+        assert ds.metadata["sessions"][0]["seeding"] == "episode"
+        assert ds.storage[:13]["fold_count"].reshape(-1).tolist() == [0, 1, 2, 3, 4] * 2 + [0, 1, 2]
+    assert hashes[2] == hashes[1] and len(set(hashes[1])) == 13
+    # a resume through the workers compares the earlier session's physics too
     cfg = _cfg(tmp_path / "resumed", "--size=4", "--workers=2", "--sheet_transitions=0")
     FoldDataset.open_or_create(cfg.output_dir(), cfg.dataset_settings()).begin_session(
         seed=0, workers=1, physics={"move_time": 0.9})
     with pytest.warns(UserWarning, match=r"(?s)other physical settings.*move_time: dataset has 0.9"):
         assert collect(cfg).complete
+    with pytest.raises(ValueError, match="--workers=2: the hardware backend has one robot"):
+        collect(_cfg(tmp_path / "robot", "--env.backend=hardware", "--workers=2"))
 
 
-class _SlowFold(Transform):
-    """Holds its worker for 0.2 s in every step, as a simulated fold does."""
-
-    def _step(self, tensordict, next_tensordict):
-        time.sleep(0.2)
-        return next_tensordict
-
-
-def _slow_env(seed: int):
-    from envs import make_env
-
-    return TransformedEnv(make_env("ideal", resolution=32, seed=seed), _SlowFold())
+def _cut(source: FoldDataset, path, count: int) -> None:
+    """A dataset with ``source``'s settings and its first ``count`` transitions, as a collection
+    stopped there leaves it."""
+    ds = FoldDataset.open_or_create(path, source.metadata["settings"])
+    ds.begin_session(seed=0, workers=1, physics={})
+    ds.append(source.storage[0:count])
+    ds.end_session()
 
 
-def test_parallel_workers_leave_the_parent_idle_while_they_fold():
-    """The parent waits for its workers without spinning: TorchRL's shared buffers would have it
-    poll their done flags and take a core the workers need."""
-    from foldrl.agent.policies import RandomFoldPolicy
+def test_a_resumed_episode_is_remade_and_a_different_remake_named(tmp_path, monkeypatch):
+    """A collection stopped inside an episode continues it: the simulator remakes the committed
+    folds from the episode's seed without writing them again, so the dataset is the uninterrupted
+    one; if the remake differs from what is stored (other software), the stored folds are kept and
+    the warning names them."""
+    import foldrl.data.collection as collection
 
-    env = parallel_envs([functools.partial(_slow_env, i) for i in range(2)])
-    try:
-        policy = RandomFoldPolicy(seed=0)
-        td = env.step(policy(env.reset()))["next"]
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(5):
-            td = env.step(policy(td))["next"]
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    finally:
-        env.close()
-    assert wall >= 1.0  # the workers slept through five steps together
-    assert cpu < 0.25 * wall, f"the parent used {cpu:.2f} s of CPU in {wall:.2f} s"
+    whole = FoldDataset.open(collect(_cfg(tmp_path / "whole", "--size=12", "--sheet_transitions=0")).path)
+    hashes = _row_hashes(whole)
+    _cut(whole, tmp_path / "cut", 7)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert collect(_cfg(tmp_path / "cut", "--size=12", "--sheet_transitions=0")).collected_now == 5
+    assert _row_hashes(FoldDataset.open(tmp_path / "cut")) == hashes
+
+    _cut(whole, tmp_path / "other", 7)
+    seed = collection.episode_seed
+    monkeypatch.setattr(collection, "episode_seed", lambda s, e: seed(s + 1, e))
+    with pytest.warns(UserWarning, match=r"remade the committed transitions \[5, 6\] differently"):
+        result = collect(_cfg(tmp_path / "other", "--size=12", "--sheet_transitions=0"))
+    assert result.collected_now == 5
+    other = _row_hashes(FoldDataset.open(tmp_path / "other"))
+    assert other[:7] == hashes[:7] and other[7:10] != hashes[7:10]
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -210,6 +217,9 @@ def test_killed_collection_resumes_keeping_every_transition_once(tmp_path, worke
     sessions = ds.metadata["sessions"]
     assert len(sessions) == 2 and sessions[1]["transitions_before"] == n_killed
     assert sum(ds.metadata["counters"].values()) == size
+    # and the kill changed nothing: an uninterrupted collection writes the same transitions
+    whole = collect(_cfg(tmp_path / "whole", f"--size={size}", "--sheet_transitions=0"))
+    assert _row_hashes(FoldDataset.open(whole.path)) == hashes
 
 
 def test_a_commit_after_the_first_writes_only_the_length_file(tmp_path):

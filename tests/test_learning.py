@@ -141,7 +141,7 @@ def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_va
     assert 0 < int(use.sum()) < 10
     x = observation_input(batch["pixels"], batch["goal_pixels"])
     with q.evaluating():
-        maps, valid = q.all_maps(x, batch["fabric_mask"])
+        maps, valid = q.all_maps(x, batch["fabric_mask"], crop=False)  # whole maps: a towel out of view has no window
     gaps = []
     for b in use.nonzero().reshape(-1).tolist():
         m = maps[scale[b]][b, rot[b]]

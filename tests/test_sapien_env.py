@@ -9,6 +9,7 @@ from dataclasses import asdict
 
 import numpy as np
 import pytest
+import torch
 from helpers import RES, rigid_pose
 from torchrl.envs.utils import check_env_specs
 
@@ -363,3 +364,24 @@ def test_two_evaluation_workers_fold_each_trial_as_one_process_does():
         curves[workers] = {m: [ev.iou for ev in r.values()] for m, r in res.items()}
     assert curves[2] == curves[1]
     assert curves[1]["random"][0][0] != curves[1]["random"][0][1]  # the two trials fold differently
+
+
+def test_two_collection_workers_collect_the_dataset_one_does(tmp_path):
+    """Physical random collection in episodes seeded one by one: two spawned workers, each with its
+    own simulator, write the dataset one process writes, byte for byte. The soft reset drops the
+    towel from the flat, so an episode does not depend on the one before."""
+    from foldrl.config import parse_config
+    from foldrl.data.collection import collect
+    from foldrl.data.dataset import FoldDataset
+    from foldrl.settings import CollectConfig
+
+    data = {}
+    for workers in (1, 2):
+        cfg = parse_config(CollectConfig(), [f"--out={tmp_path / str(workers)}", "--env.backend=sapien",
+                                             f"--env.resolution={RES}", "--size=4", "--soft_reset_every=2",
+                                             f"--workers={workers}", "--progress=false", "--sheet_transitions=0"])
+        assert collect(cfg).complete
+        data[workers] = FoldDataset.open(tmp_path / str(workers)).storage[:4]
+    for key in ("pixels", "action", ("next", "pixels"), ("next", "fold_status"), "checksum"):
+        assert torch.equal(data[2][key], data[1][key]), key
+    assert not torch.equal(data[1]["pixels"][0], data[1]["pixels"][2])  # the two episodes' soft resets differ

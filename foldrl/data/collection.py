@@ -1,38 +1,49 @@
 """Random data collection into a :class:`~foldrl.data.dataset.FoldDataset`, resumable.
 
-The env resets every ``soft_reset_every`` folds (its ``max_folds`` truncation, with
-``default_reset`` the config's ``reset``: the paper's soft reset, or the evaluation's jittered flat
-start for data from states like the goals' start) and a TorchRL ``Collector`` drives the random policy; each batch of
-transitions is committed to disk before the next fold. Interrupting (Ctrl-C, a kill, a crash)
-loses at most the fold in progress; running the same command again continues where it stopped.
-A resumed session draws fresh random numbers (seeded by the settings' seed and the number of
-transitions already collected), starting with a soft reset.
+The data comes in episodes of ``soft_reset_every`` folds, each starting with the config's
+``reset`` (the paper's soft reset, or the evaluation's jittered flat start for data from states
+like the goals' start). Episode ``e`` is transitions ``e * soft_reset_every`` onward, and the env and
+the random policy are seeded for it alone (:func:`episode_seed`: the settings' seed and ``e``; a
+simulator's soft reset drops the towel from the flat, so it does not depend on the episode before).
+So a dataset does not depend on how many workers collected it, nor on where it was interrupted.
+
+With ``workers`` > 1 whole episodes run on worker processes, each with its own env
+(:mod:`foldrl.env_workers`), and are written in episode order. TorchRL's ``Collector`` over a
+``ParallelEnv`` is not used for this: it resets and seeds each worker's env itself (one seed per
+worker, episodes resetting when they end), so the data would depend on the worker count.
+
+Every transition is committed to disk before the next is written. Interrupting (Ctrl-C, a kill, a
+crash) loses at most the fold in progress with one worker, and the episodes under way (one per
+worker) with more; running the same command again continues where it stopped. An episode cut
+short is finished on resume: a simulator remakes its committed folds from the episode's seed, not
+writing them again (a warning names any that came out different), and a real robot, which cannot
+remake them, resets and makes the rest.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import functools
 import json
+import math
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from torchrl.collectors import Collector
-from torchrl.envs import ParallelEnv
+import torch
 from tqdm.auto import tqdm
 
 from envs.camera import CameraModel
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
-from foldrl.config import check_output_folder
-from foldrl.data.dataset import FoldDataset, describe_differences
 from foldrl.agent.policies import RandomFoldPolicy
+from foldrl.config import check_output_folder
+from foldrl.data.dataset import RECORD_KEYS, FoldDataset, describe_differences, transition_checksums
+from foldrl.env_workers import env_pool, worker_env
 from foldrl.settings import CollectConfig
 
-__all__ = ["collect", "CollectResult", "save_transition_sheet", "parallel_envs", "COLLECT_RESETS"]
+__all__ = ["collect", "CollectResult", "save_transition_sheet", "episode_seed", "COLLECT_RESETS"]
 
 COLLECT_RESETS = ("soft", "flat_jittered")  # the resets random collection may use
 
@@ -46,33 +57,57 @@ class CollectResult:
     complete: bool
 
 
-def _session_seed(seed: int, done: int) -> int:
-    return int(np.random.SeedSequence([seed, done]).generate_state(1)[0])
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of episode ``episode`` of a collection with seed ``seed``: the env's and the random policy's."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
-def _make_env(cfg: CollectConfig, seed: int):
-    from envs import ResetMode
+class _Episodes:
+    """Runs episodes of one collection: picklable, so worker processes build their env and policy from it."""
 
-    return cfg.env.make(default_reset=ResetMode.parse(cfg.reset), max_folds=cfg.soft_reset_every, seed=seed)
+    def __init__(self, cfg: CollectConfig) -> None:
+        self.cfg = cfg
+        self._policy = None
+
+    def make_env(self):
+        from envs import ResetMode
+
+        cfg = self.cfg
+        return cfg.env.make(default_reset=ResetMode.parse(cfg.reset), max_folds=cfg.soft_reset_every, seed=cfg.seed)
+
+    def run(self, env, episode: int, folds: int, committed: int = 0):
+        """Yield episode ``episode``'s transitions from its ``committed``-th to its ``folds``-th. Those
+        before are remade first on a simulator (they follow from the seed), not on a real robot."""
+        from envs import reset_request
+
+        if self._policy is None:
+            self._policy = RandomFoldPolicy(self.cfg.grid.make(), centre_bias=self.cfg.centre_bias, seed=0)
+        s = episode_seed(self.cfg.seed, episode)
+        env.set_seed(s)
+        self._policy.generator.manual_seed(s)
+        remake = committed if env.saves_state else 0
+        td = env.reset(reset_request(self.cfg.reset))
+        for k in range(folds - committed + remake):
+            transition = env.step(self._policy(td))
+            td = transition["next"]
+            yield k < remake, transition.select(*RECORD_KEYS, strict=True)
 
 
-def parallel_envs(factories) -> ParallelEnv:
-    """One worker process per factory, the parent blocking on their pipes while they step.
+def _worker_episode(task) -> tuple[int, list]:
+    episodes, episode, folds, committed = task
+    return episode, [(remade, t) for remade, t in episodes.run(worker_env(), episode, folds, committed)]
 
-    With shared buffers (TorchRL's default) the parent spin-waits on the workers' done flags and
-    takes a whole core from them; a fold's answer is a few images, cheap to send through a pipe.
-    """
-    return ParallelEnv(len(factories), list(factories), use_buffers=False)
+
+def _worker_physics() -> dict:
+    return worker_env().physical_settings()
 
 
 def _on_disk(answer) -> dict:
-    """An env's answer as stored on disk (a ParallelEnv answers once per worker, alike)."""
-    if isinstance(answer, list):
-        answer = answer[0]
+    """An answer as stored on disk (JSON types)."""
     return json.loads(json.dumps(answer))
 
 
-def _warn_if_physics_changed(dataset: FoldDataset, env, physics: dict) -> None:
+def _warn_if_physics_changed(dataset: FoldDataset, physics: dict) -> None:
     """A resumed dataset whose earlier session ran other physics (e.g. the simulator's defaults changed in
     between) is still appended to -- the settings that name the dataset match -- but the user is told
     which parameters differ; every session's physics is in ``metadata.json``."""
@@ -110,6 +145,7 @@ def collect(cfg: CollectConfig) -> CollectResult:
         )
     if cfg.reset not in COLLECT_RESETS:
         raise ValueError(f"collect.reset must be one of {', '.join(COLLECT_RESETS)}, got {cfg.reset!r}")
+    cfg.env.check_workers(cfg.workers, "--workers")
     cfg.env.check()
     cfg.grid.make()  # raises on bad bins
     out = Path(cfg.output_dir())
@@ -122,37 +158,61 @@ def _collect(cfg: CollectConfig) -> CollectResult:
     dataset = FoldDataset.open_or_create(cfg.output_dir(), cfg.dataset_settings())
     start = time.time()
     done_before = len(dataset)
-    remaining = dataset.size - done_before
-    if remaining <= 0:
+    if dataset.complete:
         return CollectResult(dataset.path, len(dataset), 0, 0.0, True)
-    seed = _session_seed(cfg.seed, done_before)
-    if cfg.workers > 1:
-        env = parallel_envs([functools.partial(_make_env, cfg, seed + i) for i in range(cfg.workers)])
-    else:
-        env = _make_env(cfg, seed)
-    policy = RandomFoldPolicy(cfg.grid.make(), centre_bias=cfg.centre_bias, seed=seed)
-    per_batch = cfg.workers
-    collector = Collector(
-        env, policy, frames_per_batch=per_batch, total_frames=-1, device="cpu",
-        trust_policy=True, auto_register_policy_transforms=False,
-    )
-    physics = _on_disk(env.physical_settings())
-    _warn_if_physics_changed(dataset, env, physics)
-    dataset.begin_session(seed=seed, workers=cfg.workers, physics=physics)
-    bar = tqdm(total=dataset.size, initial=done_before, desc=f"collecting {dataset.path}", unit="fold", disable=not cfg.progress)
+    per = cfg.soft_reset_every
+    # (episode, its folds, those already on disk): the first may have been cut short by an interrupt
+    tasks = [(e, min(per, dataset.size - e * per), max(0, done_before - e * per))
+             for e in range(done_before // per, math.ceil(dataset.size / per))]
+    episodes = _Episodes(cfg)
+    bar = None
+    differ = []
+
+    def keep(episode: int, k: int, remade: bool, transition) -> None:
+        if not remade:
+            dataset.append(transition.unsqueeze(0))
+            bar.update()
+            return
+        stored = dataset.storage[episode * per + k]["checksum"]
+        if not torch.equal(transition_checksums(transition.unsqueeze(0).cpu())[0], stored):
+            differ.append(episode * per + k)
+
+    def begin(physics: dict) -> None:
+        nonlocal bar
+        physics = _on_disk(physics)
+        _warn_if_physics_changed(dataset, physics)
+        dataset.begin_session(seed=cfg.seed, workers=cfg.workers, seeding="episode", physics=physics)
+        bar = tqdm(total=dataset.size, initial=done_before, desc=f"collecting {dataset.path}", unit="fold",
+                   disable=not cfg.progress)
+
     try:
-        for batch in collector:
-            take = min(len(dataset) + batch.numel(), dataset.size) - len(dataset)
-            dataset.append(batch.reshape(-1)[:take])
-            bar.update(take)
-            if dataset.complete:
-                break
+        if cfg.workers == 1:
+            env = episodes.make_env()
+            try:
+                begin(env.physical_settings())
+                for episode, folds, committed in tasks:
+                    for k, (remade, transition) in enumerate(episodes.run(env, episode, folds, committed)):
+                        keep(episode, k, remade, transition)
+            finally:
+                env.close()
+        else:
+            jobs = [(episodes, e, folds, committed) for e, folds, committed in tasks]
+            with env_pool(min(cfg.workers, len(jobs)), episodes.make_env) as pool:
+                begin(pool.apply(_worker_physics))
+                for episode, transitions in pool.imap(_worker_episode, jobs):
+                    for k, (remade, transition) in enumerate(transitions):
+                        keep(episode, k, remade, transition)
     finally:
-        bar.close()
-        collector.shutdown()
-        if not env.is_closed:
-            env.close()
-        dataset.end_session()
+        if bar is not None:
+            bar.close()
+            dataset.end_session()
+    if differ:
+        warnings.warn(
+            f"resuming {dataset.path}: the simulator remade the committed transitions {differ} differently from "
+            "the stored ones (another machine or other software?); the stored ones are kept, and the rest of "
+            "their episode continues from the remade state",
+            stacklevel=2,
+        )
     if cfg.sheet_transitions:
         camera = CameraModel(resolution=cfg.env.resolution, workspace_size=cfg.env.workspace_size)
         save_transition_sheet(dataset, dataset.path / "transitions.png", cfg.sheet_transitions, camera)

@@ -89,8 +89,8 @@ def check_eval(cfg: EvalConfig, env_cfg=None) -> None:
         raise ValueError(f"--eval.workers must be >= 1, got {cfg.workers!r}")
     if cfg.seed < 0:
         raise ValueError(f"--eval.seed must be >= 0, got {cfg.seed!r}")
-    if env_cfg is not None and env_cfg.backend == "hardware" and cfg.workers > 1:
-        raise ValueError(f"--eval.workers={cfg.workers}: the hardware backend has one robot; use --eval.workers=1")
+    if env_cfg is not None:
+        env_cfg.check_workers(cfg.workers, "--eval.workers")
 
 
 def baseline_policies(grid, centre_bias: float, names=BASELINES) -> dict:

@@ -26,10 +26,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing
 import os
 import pickle
-import signal
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +42,7 @@ from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, Fold, fold_to_action, get_goal, make_goal, place_program
 from envs.pictures import draw_fold_arrow, upscale
 from foldrl.agent.action_grid import ActionGrid, GridGeometry
+from foldrl.env_workers import env_pool, worker_env
 from foldrl.interrupts import StepBoundary
 
 __all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "TrialJournal", "goal_images", "evaluate_policy",
@@ -321,49 +320,26 @@ def run_trial(env: FoldEnv, make_policy, goal: str, goal_pixels: np.ndarray, tri
     return {"goal": goal, "trial": trial, "success": success, "iou": ious}, frames if keep else None
 
 
-_WORKER: dict = {}  # in an evaluation worker: its env factory, and its env once built
-
-
-def _start_worker(env_factory, threads: int) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent decides
-    torch.set_num_threads(threads)
-    _WORKER["factory"] = env_factory
-
-
 def _worker_trial(task) -> tuple[str, dict, list | None]:
-    # the env is built by the first trial, not the pool's initializer: an error there would make the
-    # pool restart the worker for ever, while a trial's error reaches the parent
-    if "env" not in _WORKER:
-        _WORKER["env"] = _WORKER["factory"]()
     method, make_policy, goal, goal_pixels, trial, seed, max_folds, keep = task
-    entry, frames = run_trial(_WORKER["env"], make_policy, goal, goal_pixels, trial, seed, max_folds, keep)
+    entry, frames = run_trial(worker_env(), make_policy, goal, goal_pixels, trial, seed, max_folds, keep)
     return method, entry, frames
 
 
 def _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, workers, env_factory, keep) -> None:
-    """``todo``'s trials on ``workers`` processes (spawned: the parent's simulator and renderer are not
-    fork-safe), each result kept as it arrives. On an interrupt or a worker's error the workers are
-    stopped; their unfinished trials are not kept."""
+    """``todo``'s trials on ``workers`` processes (:func:`foldrl.env_workers.env_pool`), each result kept
+    as it arrives. On an interrupt or a worker's error the workers are stopped; their unfinished
+    trials are not kept."""
     for method in dict.fromkeys(m for m, _, _ in todo):
         try:
             pickle.dumps(policies[method])
         except Exception as e:
             raise ValueError(f"--eval.workers={workers} runs trials in other processes, and the policy {method!r} "
                              f"cannot be sent there ({e}); use --eval.workers=1") from None
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
     tasks = [(m, policies[m], g, goals_pixels[g], t, seed, max_folds, t < keep_frames) for m, g, t in todo]
-    pool = multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)), _start_worker,
-                                                     (env_factory, max(1, cores // workers)))
-    try:
+    with env_pool(min(workers, len(tasks)), env_factory) as pool:
         for method, entry, frames in pool.imap_unordered(_worker_trial, tasks):
             keep(method, entry, frames)
-        pool.close()
-    finally:
-        pool.terminate()
-        pool.join()
 
 
 def pad_iou_curves(curves, length: int | None = None) -> np.ndarray:
