@@ -17,7 +17,7 @@ import signal
 
 import torch
 
-__all__ = ["worker_env", "env_pool", "cores"]
+__all__ = ["worker_env", "env_pool", "cores", "interruptible"]
 
 _WORKER: dict = {}  # in a worker: its env factory, and its env once built
 
@@ -68,3 +68,18 @@ def env_pool(workers: int, env_factory, start_timeout: float = 300.0):
     finally:
         pool.terminate()
         pool.join()
+
+
+def interruptible(results, boundary, poll: float = 0.5):
+    """The results of a pool's ``imap`` / ``imap_unordered`` iterator, reading ``boundary`` (a
+    :class:`~foldrl.interrupts.StepBoundary`) every ``poll`` seconds while waiting, so that a signal
+    ends the wait without waiting for a long task to finish."""
+    while True:
+        boundary.check()
+        try:
+            item = results.next(timeout=poll)
+        except StopIteration:
+            return
+        except multiprocessing.TimeoutError:
+            continue
+        yield item

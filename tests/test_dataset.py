@@ -175,13 +175,20 @@ def test_a_resumed_episode_is_remade_and_a_different_remake_named(tmp_path, monk
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_killed_collection_resumes_keeping_every_transition_once(tmp_path, workers):
+@pytest.mark.parametrize("stop", ["SIGKILL", "SIGINT"])
+def test_killed_collection_resumes_keeping_every_transition_once(tmp_path, workers, stop):
     out = tmp_path / "ds"
     size = 600
     cmd = [sys.executable, str(ROOT / "recipes" / "collect.py"), "--preset=cpu", f"--out={out}", f"--size={size}",
            "--progress=false", "--sheet_transitions=0", f"--workers={workers}"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # SIGINT to a collection started as a shell's background job, with SIGINT ignored (Python then
+    # installs no handler for it): it still stops after the fold under way
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     length_file = out / "storage" / "storage_metadata.json"
     deadline = time.time() + 120
     committed = 0
@@ -195,8 +202,11 @@ def test_killed_collection_resumes_keeping_every_transition_once(tmp_path, worke
                 break
         time.sleep(0.01)
     assert proc.poll() is None, "collection finished before it could be killed: " + proc.stdout.read().decode()
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(getattr(signal, stop))
+    output = proc.communicate(timeout=60)[0].decode()
+    if stop == "SIGINT":
+        assert proc.returncode == 130, output
+        assert "interrupted: " in output and "run the same command to resume" in output
     killed = FoldDataset.open(out)
     n_killed = len(killed)
     assert 40 <= n_killed < size

@@ -216,13 +216,18 @@ def test_a_killed_evaluation_continues_after_its_last_finished_trial_with_the_sa
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_an_interrupted_evaluation_exits_130_keeping_its_finished_trials(tmp_path, workers):
+@pytest.mark.parametrize("started", ["foreground", "background"])
+def test_an_interrupted_evaluation_exits_130_keeping_its_finished_trials(tmp_path, workers, started):
     journal = tmp_path / "e" / "trials" / "random.jsonl"
-    # enough trials that the signal lands while many are left: two workers run 300 of these trials in
-    # ~6 s, and once, on a loaded host, all of them finished before it landed; 3000 take ~3 min
+    # enough trials that the signal lands while many are left (two workers run 300 of them in ~6 s)
     args = [sys.executable, *[a for a in _baseline_args(tmp_path / "e") if not a.startswith("--eval.trials")],
             "--eval.trials=1000", f"--eval.workers={workers}"]
-    proc = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a shell's background job starts with SIGINT ignored, and Python then installs no handler for it
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN if started == "background" else signal.default_int_handler)
+    try:
+        proc = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     _wait_for_rows(journal, 3, proc)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)

@@ -12,9 +12,10 @@ With ``workers`` > 1 whole episodes run on worker processes, each with its own e
 ``ParallelEnv`` is not used for this: it resets and seeds each worker's env itself (one seed per
 worker, episodes resetting when they end), so the data would depend on the worker count.
 
-Every transition is committed to disk before the next is written. Interrupting (Ctrl-C, a kill, a
-crash) loses at most the fold in progress with one worker, and the episodes under way (one per
-worker) with more; running the same command again continues where it stopped. An episode cut
+Every transition is committed to disk before the next is written. Ctrl-C or SIGTERM stops after the
+fold in progress with one worker and at once with more (a second signal stops at once). A kill or a
+crash loses at most the fold in progress with one worker, and an interrupt or a kill the episodes
+under way (one per worker) with more; running the same command again continues where it stopped. An episode cut
 short is finished on resume: a simulator remakes its committed folds from the episode's seed, not
 writing them again (a warning names any that came out different), and a real robot, which cannot
 remake them, resets and makes the rest.
@@ -40,7 +41,8 @@ from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
 from foldrl.agent.policies import RandomFoldPolicy
 from foldrl.config import check_output_folder
 from foldrl.data.dataset import RECORD_KEYS, FoldDataset, describe_differences, transition_checksums
-from foldrl.env_workers import env_pool, worker_env
+from foldrl.env_workers import env_pool, interruptible, worker_env
+from foldrl.interrupts import StepBoundary
 from foldrl.settings import CollectConfig
 
 __all__ = ["collect", "CollectResult", "save_transition_sheet", "episode_seed", "COLLECT_RESETS"]
@@ -190,16 +192,18 @@ def _collect(cfg: CollectConfig) -> CollectResult:
             env = episodes.make_env()
             try:
                 begin(env.physical_settings())
-                for episode, folds, committed in tasks:
-                    for k, (remade, transition) in enumerate(episodes.run(env, episode, folds, committed)):
-                        keep(episode, k, remade, transition)
+                with StepBoundary() as boundary:
+                    for episode, folds, committed in tasks:
+                        for k, (remade, transition) in enumerate(episodes.run(env, episode, folds, committed)):
+                            keep(episode, k, remade, transition)
+                            boundary.check()
             finally:
                 env.close()
         else:
             jobs = [(episodes, e, folds, committed) for e, folds, committed in tasks]
-            with env_pool(min(cfg.workers, len(jobs)), episodes.make_env) as pool:
+            with env_pool(min(cfg.workers, len(jobs)), episodes.make_env) as pool, StepBoundary() as boundary:
                 begin(pool.apply(_worker_physics))
-                for episode, transitions in pool.imap(_worker_episode, jobs):
+                for episode, transitions in interruptible(pool.imap(_worker_episode, jobs), boundary):
                     for k, (remade, transition) in enumerate(transitions):
                         keep(episode, k, remade, transition)
     finally:

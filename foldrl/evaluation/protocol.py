@@ -42,7 +42,7 @@ from envs import FoldEnv, ResetMode, reset_request
 from envs.goals import GOALS, Fold, fold_to_action, get_goal, make_goal, place_program
 from envs.pictures import draw_fold_arrow, upscale
 from foldrl.agent.action_grid import ActionGrid, GridGeometry
-from foldrl.env_workers import env_pool, worker_env
+from foldrl.env_workers import env_pool, interruptible, worker_env
 from foldrl.interrupts import StepBoundary
 
 __all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "TrialJournal", "goal_images", "evaluate_policy",
@@ -329,7 +329,8 @@ def _worker_trial(task) -> tuple[str, dict, list | None]:
 def _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, workers, env_factory, keep) -> None:
     """``todo``'s trials on ``workers`` processes (:func:`foldrl.env_workers.env_pool`), each result kept
     as it arrives. On an interrupt or a worker's error the workers are stopped; their unfinished
-    trials are not kept."""
+    trials are not kept. SIGINT and SIGTERM are caught as on one process (:class:`StepBoundary`), also
+    where the process started with SIGINT ignored (a shell's background job)."""
     for method in dict.fromkeys(m for m, _, _ in todo):
         try:
             pickle.dumps(policies[method])
@@ -337,8 +338,8 @@ def _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, 
             raise ValueError(f"--eval.workers={workers} runs trials in other processes, and the policy {method!r} "
                              f"cannot be sent there ({e}); use --eval.workers=1") from None
     tasks = [(m, policies[m], g, goals_pixels[g], t, seed, max_folds, t < keep_frames) for m, g, t in todo]
-    with env_pool(min(workers, len(tasks)), env_factory) as pool:
-        for method, entry, frames in pool.imap_unordered(_worker_trial, tasks):
+    with env_pool(min(workers, len(tasks)), env_factory) as pool, StepBoundary() as boundary:
+        for method, entry, frames in interruptible(pool.imap_unordered(_worker_trial, tasks), boundary):
             keep(method, entry, frames)
 
 
