@@ -262,11 +262,14 @@ def evaluate_policies(
 
     try:
         if workers == 1 or not todo:
-            for method, name, trial in todo:
-                with StepBoundary() as boundary:
+            # one boundary over the whole loop: a signal between two trials (where a process started with
+            # SIGINT ignored would otherwise lose it) ends the run at the next trial's start
+            with StepBoundary() as boundary:
+                for method, name, trial in todo:
+                    boundary.check()
                     entry, frames = run_trial(env, policies[method], name, goals_pixels[name], trial, seed, max_folds,
                                               trial < keep_frames, boundary)
-                keep(method, entry, frames)
+                    keep(method, entry, frames)
         else:
             _run_in_workers(todo, policies, goals_pixels, seed, max_folds, keep_frames, workers, env_factory, keep)
     finally:
