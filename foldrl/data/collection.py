@@ -12,13 +12,13 @@ With ``workers`` > 1 whole episodes run on worker processes, each with its own e
 ``ParallelEnv`` is not used for this: it resets and seeds each worker's env itself (one seed per
 worker, episodes resetting when they end), so the data would depend on the worker count.
 
-Every transition is committed to disk before the next is written. Ctrl-C or SIGTERM stops after the
-fold in progress with one worker and at once with more (a second signal stops at once). A kill or a
-crash loses at most the fold in progress with one worker, and an interrupt or a kill the episodes
-under way (one per worker) with more; running the same command again continues where it stopped. An episode cut
-short is finished on resume: a simulator remakes its committed folds from the episode's seed, not
-writing them again (a warning names any that came out different), and a real robot, which cannot
-remake them, resets and makes the rest.
+Every transition is committed to disk before the next is written. With one worker, Ctrl-C or
+SIGTERM stops after the fold in progress (a second signal stops at once), and a kill or a crash
+loses at most that fold. With more, a signal or a kill stops the workers at once and loses the
+episodes under way (one per worker). Running the same command again continues where it stopped.
+An episode cut short is finished on resume: a simulator remakes its committed folds from the
+episode's seed, not writing them again (a warning names any that came out different), and a real
+robot, which cannot remake them, resets and makes the rest.
 """
 
 from __future__ import annotations
