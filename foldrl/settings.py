@@ -12,7 +12,7 @@ from foldrl.agent.action_grid import ActionGrid
 BASELINES = ("random", "oracle", "grid_oracle")  # evaluated beside the learned policies
 CENTRE_BIAS = 4.0  # direction bias of the random policy toward the workspace centre (collection and the baseline)
 
-__all__ = ["EnvConfig", "GridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "ExperimentConfig", "COMPARISON", "EXPERIMENT_FIXED",
+__all__ = ["AverageConfig", "EnvConfig", "GridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "ExperimentConfig", "COMPARISON", "EXPERIMENT_FIXED",
            "CurveConfig", "EvaluateConfig", "RandomBaselineConfig", "CalibrateConfig", "CheckConfig", "RecordConfig",
            "ReportConfig", "SweepConfig", "BASELINES", "CENTRE_BIAS", "PRESETS", "PRESET_HELP", "stage_presets", "COLLECT_PRESETS",
            "COLLECT_PRESET_HELP"]
@@ -246,6 +246,12 @@ class CalibrateConfig:
     out: str = "runs/calibration"
     write_docs: bool = False
     progress: bool = True
+
+
+@dataclass
+class AverageConfig:
+    policies: tuple[str, ...] = ()  # snapshots (or checkpoints) of one training run, two or more
+    out: str = ""  # the averaged policy's file (a new one: an existing file is never replaced)
 
 
 @dataclass

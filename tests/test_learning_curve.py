@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -16,6 +17,7 @@ from foldrl.evaluation.learning_curve import (
     CurveConfig,
     crease_shift_px,
     goal_discrimination,
+    pick_offsets_px,
     run_learning_curve,
     snapshot_steps,
 )
@@ -54,8 +56,11 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     points = run_learning_curve(cfg)
     assert [p["step"] for p in points] == [2, 6]
     for p in points:
-        diag = p["diagnostic"]["triangle"]
-        assert 0.0 <= diag["oracle_rank"] <= 1.0 and diag["greedy_q"] >= diag["oracle_q"] - 1e-6
+        for diag in (p["diagnostic"]["triangle"], p["grid_goal_diagnostic"]["triangle"]):
+            assert 0.0 <= diag["oracle_rank"] <= 1.0 and diag["greedy_q"] >= diag["oracle_q"] - 1e-6
+            # the pick offsets of a greedy pick on the towel (a 30 cm towel in a 33 cm view)
+            assert abs(diag["greedy_along_cm"]) < 45 and abs(diag["greedy_across_cm"]) < 45
+            assert diag["greedy_fold"].endswith(" cm")
         disc = p["goal_discrimination"]  # the data-side diagnostic: greedy Q is at least Q at the taken pick
         assert 20 <= disc["transitions"] <= 40 and disc["max_q_reached"] >= disc["q_taken_reached"] - 1e-6
         assert 0.0 <= disc["overrated"] <= 1.0 and 0.0 <= disc["greedy_taken_fold"] <= disc["greedy_taken_bin"] <= 1.0
@@ -67,6 +72,17 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     assert cv2.imread(str(out / "curve.png")) is not None
     assert cv2.imread(str(out / "scaled" / "qmaps_step_6.png")) is not None
     assert f"{points[1]['goal_discrimination']['max_q_reached']:.2f} / " in (out / "curve.md").read_text()
+    grid_goals = np.load(out / "grid_goal_images.npz")
+    assert grid_goals["triangle"].shape == (32, 32, 3) and '"grid": {"rotations": 8' in str(grid_goals["settings"])
+    table = (out / "curve.md").read_text().split("The greedy first fold on the exact flat start")[1]
+    assert table.count("| scaled (scaled) | ") == 2 and " · " in table
+    # a result without the pick diagnostics gets them again, without evaluating its trials again
+    saved = json.loads((out / "scaled" / "step_6.json").read_text())
+    journal = (out / "trials").stat().st_mtime_ns, sorted(p.name for p in (out / "trials").iterdir())
+    (out / "scaled" / "step_6.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "grid_goal_diagnostic"}))
+    run_learning_curve(cfg)
+    assert json.loads((out / "scaled" / "step_6.json").read_text()) == saved
+    assert ((out / "trials").stat().st_mtime_ns, sorted(p.name for p in (out / "trials").iterdir())) == journal
     # a result without the data-side diagnostic gets it, without evaluating the trials again
     saved = json.loads((out / "scaled" / "step_2.json").read_text())
     (out / "scaled" / "step_2.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "goal_discrimination"}))
@@ -95,6 +111,18 @@ def test_the_crease_shift_is_the_picks_move_along_the_fold():
     second = crease_shift_px(torch.tensor([[13.0, 10.0], [6.0, 10.0], [7.0, 7.0]]), actions)
     assert torch.allclose(first, torch.tensor([3.0, 0.0, 3 * math.sqrt(2)], dtype=torch.float64), atol=1e-6)
     assert torch.allclose(second, torch.tensor([0.0, 4.0, 0.0], dtype=torch.float64), atol=1e-6)
+
+
+def test_pick_offsets_are_signed_along_the_fold_and_to_its_right():
+    # a fold to the right (0 deg) and one up (90 deg: towards row 0), picks at (10, 10)
+    actions = torch.tensor([[10.0, 10.0, 0.0, 0.13], [10.0, 10.0, math.pi / 2, 0.13]])
+    # 3 px further along each fold, then 2 px to each direction's right (down for the first, right for the second)
+    along = pick_offsets_px(torch.tensor([[10.0, 13.0], [7.0, 10.0]]), actions)
+    right = pick_offsets_px(torch.tensor([[12.0, 10.0], [10.0, 12.0]]), actions)
+    back = pick_offsets_px(torch.tensor([[10.0, 8.0], [11.0, 9.0]]), actions)
+    assert torch.allclose(along, torch.tensor([[3.0, 0.0], [3.0, 0.0]], dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(right, torch.tensor([[0.0, 2.0], [0.0, 2.0]], dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(back, torch.tensor([[-2.0, 0.0], [-1.0, -1.0]], dtype=torch.float64), atol=1e-6)
 
 
 def test_hindsight_accuracy_counts_picks_by_their_crease(trained):
@@ -138,3 +166,43 @@ def test_evaluate_recipe_takes_the_resolution_from_the_checkpoint(trained, tmp_p
     bad = subprocess.run([*args, "--env.resolution=64"], cwd=repo, capture_output=True, text=True, timeout=300,
                          env={**os.environ, "WANDB_MODE": "disabled"})
     assert bad.returncode == 2 and "trained at 32 px; set --env.resolution=32" in bad.stderr
+
+
+def test_averaged_policy_is_the_mean_of_one_runs_snapshots(trained, tmp_path):
+    from envs import ResetMode, make_env, reset_request
+    from foldrl.agent.checkpoints import load_checkpoint, save_checkpoint
+    from foldrl.agent.policies import GreedyFoldPolicy
+    from foldrl.agent.training import average_policies
+
+    def average(*args):
+        return subprocess.run([sys.executable, "recipes/average_policies.py", *args], capture_output=True, text=True)
+
+    root, run, _ = trained
+    snaps = [str(snapshot_steps(run)[k]) for k in (2, 4, 6)]
+    out = tmp_path / "avg.pt"
+    done = average(f"--policies={','.join(snaps)}", f"--out={out}")
+    assert done.returncode == 0, done.stderr
+    state, parts = load_checkpoint(out), [load_checkpoint(p) for p in snaps]
+    assert [a["step"] for a in state["meta"]["averaged"]] == [2, 4, 6] and state["step"] == 6
+    for name, tensor in state["q"].items():
+        assert torch.allclose(tensor, sum(p["q"][name] for p in parts) / 3, atol=1e-6), name
+    assert not torch.equal(state["q"]["net.module.head.weight"], parts[2]["q"]["net.module.head.weight"])
+    # it acts like any snapshot: a greedy pick on the towel
+    q = load_q(out)
+    env = make_env("ideal", resolution=32, seed=0)
+    td = env.reset(reset_request(ResetMode.FLAT))
+    td["goal_pixels"] = td["pixels"].clone()
+    row, col = GreedyFoldPolicy(q)(td)["action"][:2].round().long().clamp(0, 31).tolist()
+    assert bool(td["fabric_mask"][row, col])
+    # an existing file is refused and kept; one policy is not an average
+    stamp = out.stat().st_mtime_ns
+    again = average(f"--policies={','.join(snaps)}", f"--out={out}")
+    assert again.returncode == 2 and "exists" in again.stderr and out.stat().st_mtime_ns == stamp
+    one = average(f"--policies={snaps[0]}", f"--out={tmp_path / 'one.pt'}")
+    assert one.returncode == 2 and "at least two policies" in one.stderr and not (tmp_path / "one.pt").exists()
+    # policies of another resolution or another training seed are refused by name
+    for key, value in (("resolution", 64), ("config", {**parts[1]["meta"]["config"], "seed": 7})):
+        other = {**parts[1], "meta": {**parts[1]["meta"], key: value}}
+        save_checkpoint(other, tmp_path / "other.pt")
+        with pytest.raises(ValueError, match=r"other\.pt: .*(resolution 64|seed 7).*one training run"):
+            average_policies([snaps[0], tmp_path / "other.pt"])

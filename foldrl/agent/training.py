@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torch.optim.swa_utils import AveragedModel
 from torchrl.objectives import HardUpdate
 from tqdm.auto import tqdm
 
@@ -43,7 +44,7 @@ from foldrl.interrupts import StepBoundary
 from foldrl.run_logger import check_logger, make_logger
 from foldrl.settings import TrainConfig
 
-__all__ = ["TrainConfig", "TrainResult", "check_train_config", "train", "build_q", "load_q"]
+__all__ = ["TrainConfig", "TrainResult", "average_policies", "check_train_config", "train", "build_q", "load_q"]
 
 METHODS = ("scaled", "noscale")
 PAPER_EARLY_STOP_LOSS = 0.05  # the paper's rule; the step where it would have fired is recorded whatever early_stop_loss says
@@ -83,6 +84,43 @@ def load_q(checkpoint: str | Path, compute: str = "checkpoint", device: str = "c
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
     _load_parameters(q, state["q"], checkpoint)
     return q.to(dev)
+
+
+# what policies must share for their weights to be averaged: the network's shape and meaning (method,
+# grid, resolution) and the training run they come from (its data and its initialisation's seed)
+_AVERAGE_KEYS = ("method", "grid", "resolution", "dataset")
+
+
+def average_policies(paths: list[str | Path]) -> dict:
+    """One policy whose network weights are the mean of those of ``paths`` (snapshots or checkpoints of
+    one training run), as stochastic weight averaging does (Izmailov et al., 2018; torch's
+    ``AveragedModel``): a mean of points along one run lies in the same basin and smooths the choices
+    that the single snapshots make differently. Returned as a snapshot (``meta``, ``q``, ``step``: the
+    latest), its ``meta`` naming the averaged files and steps. Policies of other networks, data or
+    training seeds are refused by name: their weights do not average into a working network."""
+    paths = [Path(p) for p in paths]
+    if len(paths) < 2:
+        raise ValueError(f"averaging needs at least two policies, got {[str(p) for p in paths]}")
+    states = [load_checkpoint(p) for p in paths]
+    first = states[0]["meta"]
+    for path, state in zip(paths[1:], states[1:]):
+        meta = state["meta"]
+        for key in _AVERAGE_KEYS:
+            if meta.get(key) != first.get(key):
+                raise ValueError(f"{path}: its {key} {meta.get(key)!r} differs from {paths[0]}'s {first.get(key)!r}; "
+                                 "average the snapshots of one training run")
+        seed, first_seed = meta.get("config", {}).get("seed"), first.get("config", {}).get("seed")
+        if seed != first_seed:
+            raise ValueError(f"{path}: trained with seed {seed!r}, {paths[0]} with {first_seed!r}; "
+                             "average the snapshots of one training run")
+    q = build_q(first["method"], ActionGrid(**first["grid"]), first["resolution"], fast=False)
+    averaged = AveragedModel(q, use_buffers=True)
+    for path, state in zip(paths, states):
+        _load_parameters(q, state["q"], path)
+        averaged.update_parameters(q)
+    steps = [int(state["step"]) for state in states]
+    meta = {**first, "averaged": [{"policy": str(p), "step": k} for p, k in zip(paths, steps)]}
+    return {"meta": meta, "q": averaged.module.state_dict(), "step": max(steps)}
 
 
 def _load_parameters(module: torch.nn.Module, params: dict, path) -> None:

@@ -18,6 +18,12 @@ greedy fold (``<out>/<run>/qmaps_step_<k>.png``). A second one, ``goal_discrimin
 training data: over fixed dataset transitions, the greedy Q for the goal the taken fold made against
 the greedy Q for another dataset observation as the goal (nearly one fold never makes a random
 observation, so a Q that tells goals apart keeps the second far below the first).
+Both pick diagnostics also say where the greedy first fold's pick lies from the grid oracle's,
+along the fold and across it (a pick moved along the fold moves the crease by as much). The
+second one, ``grid_goal_diagnostic``, asks the same with the grid oracle's own result as the goal
+(``grid_goal_images``: a goal that the grid can make exactly): a pick that is off only for the
+goal's image is the net's nearest match to a goal its grid cannot make, not imprecision. Results
+that lack it get it (one run of each grid oracle's program, no trial).
 
 Outputs: ``curve.csv`` (one row per run, step and goal), ``curve.md`` and ``curve.png``.
 """
@@ -31,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs import ResetMode, reset_request
+from envs import FoldStatus, ResetMode, reset_request
 from envs.camera import CameraModel
 from envs.goals import PAPER_GOALS, get_goal
 from envs.pictures import draw_fold_arrow, image_sheet, save_png, upscale
@@ -53,7 +59,8 @@ from foldrl.evaluation.comparison import (
 from foldrl.evaluation.protocol import STARTS, GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.settings import CurveConfig, EvalConfig
 
-__all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "snapshot_steps"]
+__all__ = ["CurveConfig", "run_learning_curve", "oracle_rank", "goal_discrimination", "grid_goal_images",
+           "pick_offsets_px", "snapshot_steps"]
 
 
 def snapshot_steps(run: Path) -> dict[int, Path]:
@@ -69,12 +76,16 @@ def snapshot_steps(run: Path) -> dict[int, Path]:
 
 def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dict, np.ndarray]:
     """Where ``q`` ranks the grid oracle's first fold of ``goal`` on the exact flat start: its Q, the
-    greedy Q, and the fraction of valid (bin, pixel) choices valued above it; and a picture row: the
-    start with the oracle's fold, Q over the oracle's bin, Q over the greedy bin with its fold, the goal."""
+    greedy Q, and the fraction of valid (bin, pixel) choices valued above it; both bins, and the greedy
+    pick's offset along the fold and across it (cm, :func:`pick_offsets_px`) from the pick of the grid
+    oracle's fold in the greedy bin (``reference_fold``, counted from 1; its first fold if none is); and a
+    picture row: the start with the oracle's fold, Q over the oracle's bin, Q over the greedy bin with
+    its fold, the goal."""
     from foldrl.evaluation.reporting import heatmap_overlay
 
     td = env.reset(reset_request(ResetMode.FLAT, goal_pixels))
-    oracle = OracleProgramPolicy(env, goal, q.grid)(td.clone())["action"]
+    program = OracleProgramPolicy(env, goal, q.grid)
+    oracle = program(td.clone())["action"]
     rot, scale, row, col, _ = q.geometry.bins_of(oracle[None])
     with q.evaluating():
         q_maps, valid = q.read_maps(q(td.select(*q.in_keys)))
@@ -93,22 +104,61 @@ def oracle_rank(q: PixelQ, env, goal: str, goal_pixels: np.ndarray) -> tuple[dic
 
     row_images = [arrow(pixels, oracle), arrow(heatmap_overlay(pixels, bin_map(int(rot), int(scale))), oracle),
                   arrow(heatmap_overlay(pixels, bin_map(g_rot, g_scale)), greedy["action"]), upscale(goal_pixels)]
+    # the reference fold: the grid oracle's fold of the greedy bin (a goal of several folds may begin with
+    # any of them, e.g. either corner of the double inward), the nearest if several; else its first
+    folds = torch.stack(program.actions)
+    offsets = pick_offsets_px(greedy["action"][None].expand(len(folds), -1), folds)
+    bins = [[int(r), int(j)] for r, j in zip(*q.geometry.bins_of(folds)[:2])]
+    same = [k for k, b in enumerate(bins) if b == [g_rot, g_scale]]
+    ref = min(same, key=lambda k: float(offsets[k].norm())) if same else 0
+    along, across = (100 * env.camera.pixel_size * offsets[ref]).tolist()
     return {
         "oracle_q": value,
         "greedy_q": float(greedy["q_value"]),
         "oracle_rank": float((values > value).float().mean()),
         "oracle_bin": [int(rot), int(scale)],
         "greedy_bin": [g_rot, g_scale],
+        "greedy_fold": _fold_text(q.grid, (g_rot, g_scale)),
+        "reference_fold": ref + 1,
+        "reference_bin": bins[ref],
+        "greedy_along_cm": along,
+        "greedy_across_cm": across,
     }, row_images
+
+
+def grid_goal_images(env, goals: list[str], grid) -> dict[str, np.ndarray]:
+    """Each goal's grid oracle (its program snapped to ``grid``) run from the exact flat start: the
+    image it ends with, a goal that the grid's own folds make. A fold that is not ``OK`` is an error
+    naming the goal (its image would show a failed fold)."""
+    images = {}
+    for goal in goals:
+        td = env.reset(reset_request(ResetMode.FLAT))
+        policy = OracleProgramPolicy(env, goal, grid)
+        for k in range(len(get_goal(goal).folds)):
+            td = env.step(policy(td))["next"]
+            status = FoldStatus(int(td["fold_status"]))
+            if status != FoldStatus.OK:
+                raise ValueError(f"goal {goal!r}: the grid oracle's fold {k + 1} from the flat start came out {status.name}")
+        images[goal] = td["pixels"].numpy()
+    return images
+
+
+def pick_offsets_px(picks: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Where ``picks`` (row, col) lie from each fold's pick (``actions``), in image pixels: ``[N, 2]``,
+    along the fold's direction (positive: further along, so the crease moves as far past the fold's)
+    and across it (positive: to the right of the direction, as seen in the image)."""
+    angle = actions[:, 2].double()  # the camera's convention (envs.camera): direction (-sin, cos) in (row, col)
+    along = torch.stack([-torch.sin(angle), torch.cos(angle)], 1)
+    right = torch.stack([torch.cos(angle), torch.sin(angle)], 1)
+    move = picks[:, :2].double() - actions[:, :2].double()
+    return torch.stack([(move * along).sum(1), (move * right).sum(1)], 1)
 
 
 def crease_shift_px(picks: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """How far (image pixels) moving each taken fold's pick (``actions[:, :2]``, row and col) to ``picks``
     moves its crease: the part of the move along the fold's direction (a fold of the same angle and
     distance from a pick moved along the crease has the same crease)."""
-    angle = actions[:, 2].double()  # the camera's convention (envs.camera): direction (-sin, cos) in (row, col)
-    direction = torch.stack([-torch.sin(angle), torch.cos(angle)], 1)
-    return ((picks[:, :2].double() - actions[:, :2].double()) * direction).sum(1).abs()
+    return pick_offsets_px(picks, actions)[:, 0].abs()
 
 
 def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: int = 0, near_px: float = 2.0,
@@ -171,31 +221,51 @@ def _write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
-def _saved_goal_images(cfg: CurveConfig, goals: list[str], out: Path) -> dict[str, np.ndarray] | None:
-    """The goal images kept under ``out`` (None if none yet); an error if they belong to other settings."""
-    path = out / "goal_images.npz"
+def _goal_file(out: Path, grid) -> Path:
+    return out / ("goal_images.npz" if grid is None else "grid_goal_images.npz")
+
+
+def _saved_goal_images(cfg: CurveConfig, goals: list[str], out: Path, grid=None) -> dict[str, np.ndarray] | None:
+    """The goal images kept under ``out`` (with ``grid``: its grid oracle's, :func:`grid_goal_images`;
+    None if none yet); an error if they belong to other settings."""
+    path = _goal_file(out, grid)
     if not path.exists():
         return None
     saved = np.load(path)
-    if str(saved["settings"]) != _goal_settings(cfg, goals):
+    if str(saved["settings"]) != _goal_settings(cfg, goals, grid):
         raise ValueError(f"{path} holds the goal images of other settings; use another --out")
     return {g: saved[g] for g in goals}
 
 
-def _goal_settings(cfg: CurveConfig, goals: list[str]) -> str:
-    return json.dumps({"env": config_to_dict(cfg.env), "goals": goals}, sort_keys=True)
+def _goal_settings(cfg: CurveConfig, goals: list[str], grid=None) -> str:
+    settings = {"env": config_to_dict(cfg.env), "goals": goals}
+    return json.dumps(settings if grid is None else {**settings, "grid": grid.as_dict()}, sort_keys=True)
 
 
-def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path) -> dict[str, np.ndarray]:
-    saved = _saved_goal_images(cfg, goals, out)
+def _goal_images(env, cfg: CurveConfig, goals: list[str], out: Path, grid=None) -> dict[str, np.ndarray]:
+    saved = _saved_goal_images(cfg, goals, out, grid)
     if saved is not None:
         return saved
-    settings = _goal_settings(cfg, goals)
-    path = out / "goal_images.npz"
-    images = goal_images(env, goals)
+    images = goal_images(env, goals) if grid is None else grid_goal_images(env, goals, grid)
     out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, settings=np.array(settings), **images)
+    np.savez_compressed(_goal_file(out, grid), settings=np.array(_goal_settings(cfg, goals, grid)), **images)
     return images
+
+
+def _diagnose(q: PixelQ, env, cfg: CurveConfig, goals: list[str], images: dict, out: Path, run: Path, step: int) -> dict:
+    """The pick diagnostics of one snapshot, with the goals' images and with its grid oracle's own
+    results as the goals, and the picture of its Q-maps (``qmaps_step_<k>.png``)."""
+    grid_images = _goal_images(env, cfg, goals, out, q.grid)
+    ranks, grid_ranks, rows, titles = {}, {}, [], []
+    for g in goals:
+        ranks[g], pictures = oracle_rank(q, env, g, images[g])
+        grid_ranks[g], _ = oracle_rank(q, env, g, grid_images[g])
+        rows += pictures
+        titles += [f"{g}: start, grid oracle's fold", f"Q at {_fold_text(q.grid, ranks[g]['oracle_bin'])} "
+                   f"(rank {ranks[g]['oracle_rank']:.3f})", f"Q at greedy {_fold_text(q.grid, ranks[g]['greedy_bin'])}",
+                   "goal"]
+    save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
+    return {"diagnostic": ranks, "grid_goal_diagnostic": grid_ranks}
 
 
 def _refuse_other_starts(out: Path) -> None:
@@ -234,6 +304,10 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
     return runs, goals
 
 
+def _has_pick_diagnostics(result: dict, goals: list[str]) -> bool:
+    return all("reference_bin" in result.get(key, {}).get(g, {}) for key in ("diagnostic", "grid_goal_diagnostic") for g in goals)
+
+
 def run_learning_curve(cfg: CurveConfig) -> list[dict]:
     runs, goals = _validate(cfg)
     out = Path(cfg.out)
@@ -246,11 +320,16 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
             q = load_q(path, cfg.compute, cfg.device)
             _write_json(result, {**saved, "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
     snapshots = [(run, step, path) for run, step, path in chosen if not (out / run.name / f"step_{step}.json").exists()]
+    # results without the grid-goal diagnostic get both pick diagnostics again (a run of each grid
+    # oracle's program once, no trial)
+    stale = [(run, step, path) for run, step, path in chosen if (out / run.name / f"step_{step}.json").exists()
+             and not _has_pick_diagnostics(json.loads((out / run.name / f"step_{step}.json").read_text()), goals)]
     baselines = [name for name in cfg.baselines if not (out / "baselines" / f"{name}.json").exists()]
-    if not snapshots and not baselines:
+    if not snapshots and not baselines and not stale:
         _saved_goal_images(cfg, goals, out)  # other settings are refused here too
         return write_curve(out, goals)
-    _refuse_other_starts(out)
+    if snapshots or baselines:  # new trials; the pick diagnostics alone run no trial
+        _refuse_other_starts(out)
     env = eval_env(cfg.env, cfg.eval)
     try:
         images = _goal_images(env, cfg, goals, out)
@@ -260,26 +339,26 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
             return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images, journal_dir=out / "trials",
                                     env_cfg=cfg.env)[name]
 
-        grid = None
-        for run, step, path in snapshots:
+        def snapshot_q(path: Path) -> PixelQ:
             q = load_q(path, cfg.compute, cfg.device)
             if q.geometry.resolution != cfg.env.resolution:
                 raise ValueError(f"{path} was trained at {q.geometry.resolution} px; set --env.resolution={q.geometry.resolution}")
+            return q
+
+        for run, step, path in stale:
+            result = out / run.name / f"step_{step}.json"
+            q = snapshot_q(path)
+            _write_json(result, {**json.loads(result.read_text()), **_diagnose(q, env, cfg, goals, images, out, run, step)})
+        grid = None
+        for run, step, path in snapshots:
+            q = snapshot_q(path)
             grid = q.grid
             method = "scaled" if q.scaled else "noscale"
             res = evaluate(f"{method} step {step}", greedy_policy(q))
-            ranks, rows, titles = {}, [], []
-            for g in goals:
-                ranks[g], pictures = oracle_rank(q, env, g, images[g])
-                rows += pictures
-                titles += [f"{g}: start, grid oracle's fold", f"Q at {_fold_text(q.grid, ranks[g]['oracle_bin'])} "
-                           f"(rank {ranks[g]['oracle_rank']:.3f})", f"Q at greedy {_fold_text(q.grid, ranks[g]['greedy_bin'])}",
-                           "goal"]
-            save_png(out / run.name / f"qmaps_step_{step}.png", image_sheet(rows, titles, columns=4))
             _write_json(out / run.name / f"step_{step}.json", {"run": str(run), "method": method, "step": step,
                                                                "trials": cfg.eval.trials, "starts": STARTS,
                                                                "successes": _counts(res),
-                                                               "diagnostic": ranks,
+                                                               **_diagnose(q, env, cfg, goals, images, out, run, step),
                                                                "goal_discrimination": goal_discrimination(q, _dataset_of(path))})
         for name in baselines:
             if grid is None:  # the first run's grid; without runs, the training grid (8 x 3)
@@ -310,6 +389,18 @@ def _hindsight_text(point: dict) -> str:
         return "-"
     shift = "-" if d["crease_shift_cm"] is None else f"{d['crease_shift_cm']:.1f} cm"
     return f"{d['greedy_taken_bin']:.2f} / {d['greedy_taken_crease']:.2f} / {d['greedy_taken_fold']:.2f} ({shift})"
+
+
+def _offsets_text(point: dict, goal: str) -> str:
+    def cell(d: dict | None) -> str:
+        if d is None or "reference_bin" not in d:
+            return "-"
+        if d["greedy_bin"] != d["reference_bin"]:
+            return d["greedy_fold"]
+        fold = "" if d["reference_fold"] == 1 else f"fold {d['reference_fold']}: "
+        return f"{fold}{d['greedy_along_cm']:+.1f} / {d['greedy_across_cm']:+.1f}"
+
+    return f"{cell(point['diagnostic'].get(goal))} · {cell(point.get('grid_goal_diagnostic', {}).get(goal))}"
 
 
 def write_curve(out: Path, goals: list[str]) -> list[dict]:
@@ -343,6 +434,15 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
         total = sum(b["successes"].get(g, 0) for g in goals)
         lines.append(f"| {b['method']} | - | " + " | ".join(f"{b['successes'].get(g, 0)}/{b['trials']}" for g in goals)
                      + f" | {total}/{b['trials'] * len(goals)} | - | - | - |")
+    lines += ["", "The greedy first fold on the exact flat start against the grid oracle's folds: where the greedy "
+              "bin is that of one of the grid oracle's folds (its first unless named), the greedy pick's offset from "
+              "that fold's pick along the fold / across it (cm; along > 0: the crease lies that far past the grid "
+              "oracle's), else the greedy fold; first with the goal's image, after the dot with the grid oracle's "
+              "own result as the goal (a goal the grid makes).", "",
+              "| run | step | " + " | ".join(goals) + " |", "|---|---|" + "---|" * len(goals)]
+    for r in points:
+        lines.append(f"| {r['method']} ({Path(r['run']).name}) | {r['step']} | "
+                     + " | ".join(_offsets_text(r, g) for g in goals) + " |")
     (out / "curve.md").write_text("\n".join(lines) + "\n")
 
     fig, (ax, ax_rank) = plt.subplots(1, 2, figsize=(10, 3.8))
