@@ -460,7 +460,7 @@ def write_curve(out: Path, goals: list[str]) -> list[dict]:
     for axis in (ax, ax_rank):
         axis.set_xscale("log")
         if steps:
-            axis.set_xticks(steps, [str(k) for k in steps])
+            axis.set_xticks(steps, [str(k) for k in steps], rotation=45)  # slanted: close steps do not overlap
             axis.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     trials = (points or baselines or [{"trials": 1}])[0]["trials"]
     ax.set_ylim(-0.5, trials * len(goals) + 0.5)
