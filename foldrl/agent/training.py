@@ -86,9 +86,11 @@ def load_q(checkpoint: str | Path, compute: str = "checkpoint", device: str = "c
     return q.to(dev)
 
 
-# what policies must share for their weights to be averaged: the network's shape and meaning (method,
-# grid, resolution) and the training run they come from (its data and its initialisation's seed)
-_AVERAGE_KEYS = ("method", "grid", "resolution", "dataset")
+def _training_run(meta: dict) -> dict:
+    """What policies must share for their weights to be averaged: the network's shape and meaning
+    (method, grid, resolution) and the training run they come from (its data and its seed)."""
+    return {**{key: meta.get(key) for key in ("method", "grid", "resolution", "dataset")},
+            "seed": meta.get("config", {}).get("seed")}
 
 
 def average_policies(paths: list[str | Path]) -> dict:
@@ -103,16 +105,12 @@ def average_policies(paths: list[str | Path]) -> dict:
         raise ValueError(f"averaging needs at least two policies, got {[str(p) for p in paths]}")
     states = [load_checkpoint(p) for p in paths]
     first = states[0]["meta"]
+    run = _training_run(first)
     for path, state in zip(paths[1:], states[1:]):
-        meta = state["meta"]
-        for key in _AVERAGE_KEYS:
-            if meta.get(key) != first.get(key):
-                raise ValueError(f"{path}: its {key} {meta.get(key)!r} differs from {paths[0]}'s {first.get(key)!r}; "
+        for key, value in _training_run(state["meta"]).items():
+            if value != run[key]:
+                raise ValueError(f"{path}: its {key} {value!r} differs from {paths[0]}'s {run[key]!r}; "
                                  "average the snapshots of one training run")
-        seed, first_seed = meta.get("config", {}).get("seed"), first.get("config", {}).get("seed")
-        if seed != first_seed:
-            raise ValueError(f"{path}: trained with seed {seed!r}, {paths[0]} with {first_seed!r}; "
-                             "average the snapshots of one training run")
     q = build_q(first["method"], ActionGrid(**first["grid"]), first["resolution"], fast=False)
     averaged = AveragedModel(q, use_buffers=True)
     for path, state in zip(paths, states):
