@@ -10,13 +10,13 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from helpers import RES, ROOT
+from helpers import RES, ROOT, free_port
 from torchrl.envs.utils import check_env_specs
 
 from envs import FoldStatus, fold_action, make_env, reset_request
 from envs.hardware import protocol as P
 from envs.hardware.calibration import Calibration
-from envs.hardware.client import FoldServerClient, FoldServerError
+from envs.hardware.client import FoldServerClient, FoldServerError, FoldServerRestarted
 
 SIM = ["--driver=sim", "--sim_backend=ideal", f"--resolution={RES}"]
 
@@ -39,6 +39,10 @@ def req(call: str, args=None, **over) -> bytes:
     m = P.request(call, args)
     m.update(over)
     return msgpack.packb(m, use_bin_type=True)
+
+
+def status_session(address: str) -> str:
+    return raw_call(address, req("status"))["session"]
 
 
 def test_client_env_specs_and_fold_match_the_world_behind_the_server(fold_server):
@@ -156,6 +160,33 @@ def test_a_resent_fold_is_answered_from_the_record_not_run_twice(fold_server):
     image_after = P.unpack_image(client.call("observe")["pixels"], (RES, RES, 3))
     assert (image_once == image_after).all()  # a second fold of the same flap would have changed it
     client.close()
+
+
+def test_a_motion_planned_before_a_server_restart_is_refused_and_nothing_moves(fold_server):
+    port = free_port()
+    first, address = fold_server(*SIM, port=port)
+    client = FoldServerClient(address)
+    client.call("flat_reset", {"jittered": False})
+    client.call("observe")  # the client now plans on this session's picture
+    first.kill()
+    fold_server(*SIM, port=port)  # the robot side comes back as a new session
+    with pytest.raises(FoldServerRestarted, match="restarted"):
+        client.call("fold", {"row": RES / 2, "col": RES * 0.2, "angle": 0.0, "distance": 0.13})
+    other = FoldServerClient(address)
+    status = other.call("status")
+    assert status["folds_run"] == 0 and status["busy"] is False  # the stale fold never reached the arm
+    fold = {"row": RES / 2, "col": RES * 0.2, "angle": 0.0, "distance": 0.13}
+    stale = raw_call(address, req("fold", fold, session="0" * 32))
+    assert stale["ok"] is False and stale["error"]["code"] == "stale_session", stale
+    assert "0" * 32 in stale["error"]["message"]
+    bad = raw_call(address, req("fold", fold, session=7))
+    assert bad["error"]["code"] == "malformed" and "session" in bad["error"]["message"], bad
+    assert other.call("status")["folds_run"] == 0
+    current = raw_call(address, req("fold", fold, session=status_session(address)))
+    assert current["ok"] and current["result"]["status"] == "ok", current  # its own session is served
+    assert other.call("status")["folds_run"] == 1
+    client.close()
+    other.close()
 
 
 def test_the_recipes_run_unchanged_on_the_hardware_backend(fold_server, tmp_path):

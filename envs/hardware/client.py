@@ -7,6 +7,8 @@ the request under the same id -- the server answers a resent motion from its rec
 runs twice. When no answer comes for ``reconnect_s`` it raises :class:`FoldServerUnavailable`. When
 the server's session changes (the server process restarted) it raises :class:`FoldServerRestarted`:
 the towel and the robot may have been moved, so the env must not go on from its last observation.
+A motion request names the session it was planned in, so a restarted server refuses it without
+moving, also when it is resent after the restart.
 
 :class:`HardwareFoldEnv` (backend ``"hardware"``) is the fold-env interface over that client; the
 recipes run on it unchanged. A refused or failed fold comes back as a flagged transition (its
@@ -134,8 +136,9 @@ class FoldServerClient:
             raise
 
     def _call(self, call: str, args: dict[str, Any] | None) -> dict[str, Any]:
-        message = P.request(call, args, token=self.token)
         motion = call in P.MOTION_CALLS
+        # a motion names the session it was planned in: a restarted server refuses it unmoved
+        message = P.request(call, args, token=self.token, session=self.session if motion else None)
         budget = self.motion_timeout_s if motion else self.timeout_s
         started = time.monotonic()
         silent_since: float | None = None

@@ -7,7 +7,9 @@ deserialised (no pickle, no msgpack extension types). A request::
 
 ``token`` is present only when the server requires one. ``id`` names the request; the client reuses
 it when it resends after a timeout, and the server then answers from its record instead of moving
-the robot twice. A reply::
+the robot twice. A motion request may also carry ``"session": "<hex>"``, the server session its
+client last saw: a server of another session (a restarted one) refuses it with ``stale_session`` and
+moves nothing, so a fold planned on a picture from before the restart never runs. A reply::
 
     {"v": 1, "id": "<hex>", "session": "<hex>", "ok": true, "result": {...}}
     {"v": 1, "id": "<hex>", "session": "<hex>", "ok": false, "error": {"code": "<code>", "message": "<text>"}}
@@ -39,6 +41,7 @@ An image is ``{"shape": [h, w, c], "dtype": "uint8", "data": <bytes>}`` (row-maj
 Error codes: ``malformed`` (not a msgpack map of the right shape), ``too_large`` (over
 :data:`MAX_REQUEST_BYTES`), ``version`` (another protocol version), ``auth`` (missing or wrong
 token), ``unknown_call``, ``bad_args`` (wrong or non-finite argument), ``busy`` (a motion is running),
+``stale_session`` (a motion request naming another session than the server's),
 ``driver`` (the driver failed outside a fold; the message says how). A fold the safety check or the
 driver refuses is not an error: it is a result with a failure ``status`` and its ``reason``.
 """
@@ -132,10 +135,15 @@ def _no_ext(code, data):
     raise ProtocolError("malformed", f"msgpack extension types are not accepted (got type {code})")
 
 
-def request(call: str, args: dict[str, Any] | None = None, *, request_id: str | None = None, token: str | None = None) -> dict:
+def request(
+    call: str, args: dict[str, Any] | None = None, *, request_id: str | None = None, token: str | None = None,
+    session: str | None = None,
+) -> dict:
     message = {"protocol": PROTOCOL, "v": PROTOCOL_VERSION, "id": request_id or new_id(), "call": call, "args": args or {}}
     if token:
         message["token"] = token
+    if session:
+        message["session"] = session
     return message
 
 
@@ -160,6 +168,9 @@ def validate_request(message: dict[str, Any]) -> tuple[str, str, dict[str, Any]]
     request_id = message.get("id")
     if not (isinstance(request_id, str) and 0 < len(request_id) <= 64):
         raise ProtocolError("malformed", f"request id must be a string of 1-64 characters, got {request_id!r}")
+    session = message.get("session")
+    if session is not None and not (isinstance(session, str) and 0 < len(session) <= 64):
+        raise ProtocolError("malformed", f"session must be a string of 1-64 characters, got {session!r}")
     call = message.get("call")
     if not isinstance(call, str) or call not in CALLS:
         raise ProtocolError("unknown_call", f"unknown call {call!r}; calls: {sorted(CALLS)}")

@@ -11,7 +11,7 @@ arm, the server snaps the pick pixel to the nearest fabric pixel of the latest p
 the base frame with the calibration, lets the driver plan the motion and checks every waypoint
 against the safety box; a fold that fails the check is refused (status ``out_of_workspace`` with
 the reason) and nothing moves. A resent request (same id) is answered from the record, never run
-twice. The server binds 127.0.0.1 unless ``--bind`` says otherwise, and then requires a token
+twice; a motion request naming an earlier session (sent before this process started) is refused. The server binds 127.0.0.1 unless ``--bind`` says otherwise, and then requires a token
 (``FOLDRL_SERVER_TOKEN`` or ``--token_file``).
 """
 
@@ -167,6 +167,13 @@ class FoldServer:
             self.driver.stop()
             self.log("abort requested" + (" during a motion" if running else " (no motion running)"))
             return answer(P.reply_ok(request_id, self.session, {"aborted": running}))
+        expected = message.get("session")
+        if call in P.MOTION_CALLS and expected is not None and expected != self.session:
+            self.log(f"refused {call}: stale_session {expected} (this server's is {self.session})")
+            return answer(P.reply_error(
+                request_id, self.session, "stale_session",
+                f"{call} names session {expected}; this server's is {self.session} (it restarted): observe again",
+            ))
         if request_id in self._replays:  # a resend of a finished request: its recorded reply
             return answer(self._replays[request_id])
         if request_id == self._running:  # a resend while it runs: answer this identity too when done
