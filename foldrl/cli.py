@@ -1,8 +1,8 @@
 """How every recipe ends: its exit code and a one-line message instead of a traceback.
 
 * bad settings or input (``ConfigError``, ``DatasetSettingsError``, a damaged dataset, a file that
-  is not a checkpoint, a file where a folder belongs, any other ``ValueError``, e.g. a goal that
-  cannot be made): ``error: ...``, exit 2;
+  is not a checkpoint, a file where a folder belongs, a dataset or file that is not there, any other
+  ``ValueError``, e.g. a goal that cannot be made): ``error: ...``, exit 2;
 * the fold server gone or refusing (``ConnectionError``, the hardware backend): exit 3;
 * Ctrl-C or SIGTERM: exit 130.
 
@@ -27,7 +27,7 @@ def run_recipe(body: Callable[[], object], kept: str = "the dataset, the last ch
     terminate_as_interrupt()
     try:
         code = body()
-    except (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError, ValueError) as err:
+    except (FileExistsError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, ValueError) as err:
         # ConfigError, DatasetSettingsError, CheckpointError and DatasetDamagedError are ValueErrors
         print(f"error: {err}", file=sys.stderr)
         return 2

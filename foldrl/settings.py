@@ -129,7 +129,7 @@ class CollectConfig:
 
 @dataclass
 class TrainConfig:
-    dataset: str = ""  # the collected dataset's directory (required)
+    dataset: str = ""  # the collected dataset's directory, or several joined by commas (same settings but seed and size; required)
     damaged: str = "stop"  # transitions failing their checksum: stop (refuse the dataset) or skip them
     out: str = "runs/train"  # where the checkpoint, losses.csv and snapshots go; a rerun resumes from it
     method: str = "scaled"  # scaled (the paper's method) or noscale (the ablation)

@@ -278,3 +278,31 @@ def test_flagged_transitions_are_kept_but_never_sampled(tmp_path):
     batch = ds.sampler_buffer(batch_size=200).sample()
     assert not (batch["action"] == flagged_action).all(dim=1).any()
     assert (batch["next", "fold_status"] != int(FoldStatus.SIM_UNSTABLE)).all()
+
+
+def test_datasets_of_one_kind_read_as_one_and_others_are_refused_by_name(tmp_path):
+    collect(_cfg(tmp_path / "a", "--size=10", "--sheet_transitions=0"))
+    collect(_cfg(tmp_path / "b", "--size=15", "--seed=1", "--sheet_transitions=0"))
+    a, b = FoldDataset.open(tmp_path / "a"), FoldDataset.open(tmp_path / "b")
+    before = _row_hashes(a) + _row_hashes(b)
+    both = FoldDataset.open_many(f"{tmp_path / 'a'},{tmp_path / 'b'}")
+    assert len(both) == 25 and both.complete
+    for key in ("pixels", "action", ("next", "pixels"), "checksum"):
+        assert torch.equal(both[:25][key], torch.cat([a[:10][key], b[:15][key]])), key
+    settings = both.metadata["settings"]
+    assert settings["seed"] == [0, 1] and settings["size"] == 25
+    assert settings["parts"] == [str(tmp_path / "a"), str(tmp_path / "b")]
+    assert both.usable().tolist() == a.usable().tolist() + (b.usable() + 10).tolist()
+    drawn = both.sampler_buffer(batch_size=400).sample()["action"]
+    for part in (a, b):  # both parts are sampled
+        assert (drawn[:, None] == part[: len(part)]["action"][None]).all(-1).any()
+    assert FoldDataset.open_many(tmp_path / "a").path == a.path  # one path: that dataset itself
+
+    collect(_cfg(tmp_path / "c", "--size=5", "--env.resolution=32", "--sheet_transitions=0"))
+    with pytest.raises(DatasetSettingsError, match=r"beside .*a: .*env\.resolution: a has 64, c has 32"):
+        FoldDataset.open_many(f"{tmp_path / 'a'},{tmp_path / 'c'}")
+    with pytest.raises(ValueError, match="named twice"):
+        FoldDataset.open_many(f"{tmp_path / 'a'},{tmp_path / 'b'},{tmp_path / 'a'}")
+    with pytest.raises(ValueError, match="empty path"):
+        FoldDataset.open_many(f"{tmp_path / 'a'},")
+    assert _row_hashes(FoldDataset.open(tmp_path / "a")) + _row_hashes(FoldDataset.open(tmp_path / "b")) == before

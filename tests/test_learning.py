@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from torchrl.objectives import HardUpdate
 
 from foldrl.agent.action_grid import TRAIN_GRID
-from foldrl.agent.checkpoints import CheckpointError
+from foldrl.agent.checkpoints import CheckpointError, load_checkpoint
 from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ, observation_input
@@ -228,6 +228,26 @@ def test_resume_from_a_checkpoint_continues_with_identical_losses(dataset, tmp_p
     assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
     q = load_q(tmp_path / "resumed" / "checkpoint.pt")
     assert q.scaled == (method == "scaled") and q.geometry.resolution == 32
+
+
+def test_training_on_two_datasets_draws_from_both_and_resumes_exactly(dataset, tmp_path):
+    out = tmp_path / "more"
+    cfg = parse_config(CollectConfig(), ["--preset=cpu", "--env.resolution=32", f"--out={out}", "--size=20", "--seed=1",
+                                         "--progress=false", "--sheet_transitions=0"], COLLECT_PRESETS)
+    collect(cfg)
+    both = f"{dataset.path},{out}"
+    base = dict(dataset=both, checkpoint_every=4, progress=False, early_stop_window=1000)
+    train(TrainConfig(out=str(tmp_path / "straight"), steps=10, **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), steps=4, **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), steps=10, **base))
+    assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
+    alone = train(TrainConfig(out=str(tmp_path / "alone"), steps=10, **{**base, "dataset": str(dataset.path)}))
+    assert alone.steps == 10 and _losses(tmp_path / "alone") != _losses(tmp_path / "straight")
+    meta = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")["meta"]
+    assert meta["dataset"] == both and meta["dataset_settings"]["seed"] == [0, 1]
+    assert meta["dataset_settings"]["parts"] == [str(dataset.path), str(out)]
+    with pytest.raises(ValueError, match="another method or dataset"):  # its checkpoint is not the other data's
+        train(TrainConfig(out=str(tmp_path / "straight"), steps=12, **{**base, "dataset": str(dataset.path)}))
 
 
 def test_resume_across_a_target_update_inside_the_early_stop_window_is_exact(dataset, tmp_path):

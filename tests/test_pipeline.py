@@ -171,11 +171,13 @@ def test_noscale_comparison_and_its_grid_limit(tmp_path):
     assert bad.returncode == 2 and "cannot be evaluated at" in bad.stderr
 
 
-def test_recipes_name_bad_settings():
+def test_recipes_name_bad_settings(tmp_path):
     res = _run(["recipes/dqn_scaled.py", "--train.stepz=3"])
     assert res.returncode == 2 and "unknown config key --train.stepz" in res.stderr
     res = _run(["recipes/evaluate.py", "--env.resolution=64"])
     assert res.returncode == 2 and "--checkpoint=PATH is required" in res.stderr
+    res = _run(["recipes/train.py", f"--dataset={ROOT / 'datasets' / 'random_sapien_64px_300'},no/such/folds", "--steps=1"])
+    assert res.returncode == 2 and res.stderr.strip() == "error: no fold dataset at no/such/folds (missing metadata.json)", res.stderr
 
 
 def test_unknown_goals_and_baselines_are_refused_before_any_work(tmp_path):

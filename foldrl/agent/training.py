@@ -159,7 +159,7 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     check_train_config(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    dataset = FoldDataset.open(cfg.dataset, damaged=cfg.damaged)
+    dataset = FoldDataset.open_many(cfg.dataset, damaged=cfg.damaged)
     if len(dataset.skipped):
         print(f"warning: leaving out {len(dataset.skipped)} damaged transitions of {cfg.dataset}: "
               f"{dataset.skipped.tolist()[:20]}", file=sys.stderr)

@@ -49,7 +49,7 @@ from envs import FoldStatus
 UNUSABLE_STATUSES = (FoldStatus.SIM_UNSTABLE, FoldStatus.ROBOT_ERROR, FoldStatus.ABORTED)
 
 __all__ = ["FoldDataset", "DatasetSettingsError", "DatasetDamagedError", "RECORD_KEYS", "DAMAGED_CHOICES",
-           "describe_differences", "software_versions", "transition_checksums"]
+           "dataset_paths", "describe_differences", "software_versions", "transition_checksums"]
 
 FORMAT_VERSION = 2  # 2: a checksum per transition
 RECORD_KEYS = (
@@ -177,16 +177,25 @@ def software_versions() -> dict[str, str]:
     }
 
 
-def describe_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
-    """One line per key (nested keys dotted) whose value differs between ``old`` (the dataset's) and ``new``."""
+def describe_differences(old: dict, new: dict, prefix: str = "", names: tuple[str, str] = ("dataset has", "asked for")) -> list[str]:
+    """One line per key (nested keys dotted) whose value differs between ``old`` (the dataset's) and
+    ``new``; ``names`` introduce the two values."""
     out = []
     for key in sorted(set(old) | set(new)):
         a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
         if isinstance(a, dict) and isinstance(b, dict):
-            out += describe_differences(a, b, f"{prefix}{key}.")
+            out += describe_differences(a, b, f"{prefix}{key}.", names)
         elif a != b:
-            out.append(f"{prefix}{key}: dataset has {a!r}, asked for {b!r}")
+            out.append(f"{prefix}{key}: {names[0]} {a!r}, {names[1]} {b!r}")
     return out
+
+
+def dataset_paths(spec: str | Path) -> list[str]:
+    """The dataset folders of a ``--dataset`` value: one path, or several separated by commas."""
+    paths = [p.strip() for p in str(spec).split(",")]
+    if not all(paths):
+        raise ValueError(f"dataset {str(spec)!r} names an empty path; separate dataset folders with single commas")
+    return paths
 
 
 class FoldDataset:
@@ -295,6 +304,47 @@ class FoldDataset:
             )
         dataset.skipped = torch.tensor(bad, dtype=torch.int64)
         return dataset
+
+    @classmethod
+    def open_many(cls, spec: str | Path, *, damaged: str = "stop") -> "FoldDataset":
+        """The dataset at ``spec``, or the datasets of a comma-separated ``spec`` read as one (read-only,
+        copied into memory, transitions in the order named): more folds of the same kind for training.
+        They must share every setting but the seed and the size (env, bins, policy, reset, soft-reset
+        interval); the union's settings list the seeds and name the parts (``parts``)."""
+        paths = dataset_paths(spec)
+        datasets = [cls.open(p, damaged=damaged) for p in paths]
+        if len(datasets) == 1:
+            return datasets[0]
+        resolved = [Path(p).resolve() for p in paths]
+        twice = sorted({str(p) for p in paths if resolved.count(Path(p).resolve()) > 1})
+        if twice:
+            raise ValueError(f"dataset {twice[0]} is named twice; its transitions would count double")
+        first = datasets[0]
+
+        def kind(settings: dict) -> dict:
+            return {k: v for k, v in settings.items() if k not in ("seed", "size")}
+
+        for d in datasets[1:]:
+            diff = describe_differences(kind(first.metadata["settings"]), kind(d.metadata["settings"]),
+                                        names=(f"{first.path.name} has", f"{d.path.name} has"))
+            if diff:
+                raise DatasetSettingsError(f"cannot train on {d.path} beside {first.path}: they were collected with "
+                                           f"other settings ({'; '.join(diff)})")
+        empty = [str(d.path) for d in datasets if not len(d)]
+        if empty:
+            raise ValueError(f"the dataset at {empty[0]} holds no transitions")
+        data = torch.cat([d.storage[: len(d)] for d in datasets])
+        offsets = torch.tensor([0, *[len(d) for d in datasets]]).cumsum(0)
+        settings = {**first.metadata["settings"], "size": len(data),
+                    "seed": [d.metadata["settings"]["seed"] for d in datasets], "parts": [str(p) for p in paths]}
+        counters: dict[str, int] = {}
+        for d in datasets:
+            for name, count in d.metadata.get("counters", {}).items():
+                counters[name] = counters.get(name, 0) + int(count)
+        union = cls(Path(",".join(str(p) for p in paths)), {"settings": settings, "counters": counters},
+                    TensorStorage(data), writable=False)
+        union.skipped = torch.cat([d.skipped + int(offsets[i]) for i, d in enumerate(datasets)])
+        return union
 
     @staticmethod
     def _make_storage(path: Path, size: int) -> LazyMemmapStorage:

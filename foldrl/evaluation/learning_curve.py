@@ -176,7 +176,7 @@ def goal_discrimination(q: PixelQ, dataset_path: str | Path, n: int = 40, seed: 
     from foldrl.agent.qfunction import observation_input
     from foldrl.data.dataset import FoldDataset
 
-    dataset = FoldDataset.open(dataset_path)
+    dataset = FoldDataset.open_many(dataset_path)
     usable = dataset.usable()
     gen = torch.Generator().manual_seed(seed)
     pick = usable[torch.randperm(len(usable), generator=gen)[:n]]
