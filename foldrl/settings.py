@@ -161,7 +161,7 @@ class TrainConfig:
 class EvalConfig:
     trials: int = 10  # trials per goal (the paper: 10)
     max_folds: int = 5  # folds per trial at most; a trial stops at success
-    goals: tuple[str, ...] = ()  # empty: every goal of the library
+    goals: tuple[str, ...] = ()  # empty: every goal of the library; paper: the paper's six
     baselines: tuple[str, ...] = BASELINES  # evaluated beside the policy: random, oracle, grid_oracle (empty: none)
     seed: int = 0  # the trials' jittered starts and the random baseline, seeded per trial (the final tables use 0)
     progress: bool = True  # show progress bars

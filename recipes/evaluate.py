@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from envs.goals import PAPER_GOALS
 from foldrl.agent.action_grid import TEST_GRID
 from foldrl.agent.training import load_q
 from foldrl.cli import run_recipe
@@ -42,8 +41,6 @@ def main(argv=None) -> int:
         cfg = parse_config(EvaluateConfig(), argv, prog="recipes/evaluate.py")
         if not cfg.checkpoint:
             raise ConfigError("--checkpoint=PATH is required")
-        if tuple(cfg.eval.goals) == ("paper",):
-            cfg.eval.goals = PAPER_GOALS
         check_eval(cfg.eval, cfg.env)
         check_output_folder(cfg.out)
         check_eval(EvalConfig(goals=cfg.test_goals))

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from envs import ResetMode, make_env, reset_request
-from envs.goals import Fold
+from envs.goals import PAPER_GOALS, Fold
 from envs.newton_cloth import ClothConfig
 from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
 from foldrl.evaluation.comparison import baseline_policies, check_eval, eval_env, evaluate_methods
@@ -178,6 +178,15 @@ def test_recipes_name_bad_settings(tmp_path):
     assert res.returncode == 2 and "--checkpoint=PATH is required" in res.stderr
     res = _run(["recipes/train.py", f"--dataset={ROOT / 'datasets' / 'random_sapien_64px_300'},no/such/folds", "--steps=1"])
     assert res.returncode == 2 and res.stderr.strip() == "error: no fold dataset at no/such/folds (missing metadata.json)", res.stderr
+
+
+def test_every_evaluating_recipe_takes_paper_for_the_papers_six_goals(tmp_path):
+    res = _run(["recipes/random_baseline.py", "--env.resolution=32", "--eval.goals=paper", "--eval.trials=1",
+                "--eval.max_folds=1", "--eval.baselines=oracle", "--eval.progress=false", f"--out={tmp_path / 'b'}"])
+    assert res.returncode == 0, res.stderr
+    rows = [line.split(" | ")[0].strip("| ") for line in (tmp_path / "b" / "results.md").read_text().splitlines()
+            if line.startswith("| ") and "/1" in line]
+    assert rows == list(PAPER_GOALS), rows
 
 
 def test_unknown_goals_and_baselines_are_refused_before_any_work(tmp_path):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.goals import GOALS
+from envs.goals import GOALS, PAPER_GOALS
 from foldrl.agent.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.agent.qfunction import PixelQ
 from foldrl.evaluation.protocol import (
@@ -78,7 +78,9 @@ def eval_env(env_cfg, eval_cfg: EvalConfig):
 
 def check_eval(cfg: EvalConfig, env_cfg=None) -> None:
     """Refuse unknown goal or baseline names, and workers that ``env_cfg``'s backend cannot have,
-    before any work starts."""
+    before any work starts; ``goals`` ``paper`` becomes the paper's six goals (in place)."""
+    if tuple(cfg.goals) == ("paper",):
+        cfg.goals = PAPER_GOALS
     unknown = [g for g in cfg.goals if g not in GOALS]
     if unknown:
         raise ValueError(f"--eval.goals: unknown goal(s) {unknown}; choose from {list(GOALS)}")

@@ -289,7 +289,7 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
     for run in runs:
         if not snapshot_steps(run):
             raise ValueError(f"{run} holds no snapshots/step_<k>.pt (train with --train.snapshots=500,1000,...)")
-    goals = list(cfg.eval.goals) or list(PAPER_GOALS)
+    goals = list(PAPER_GOALS) if tuple(cfg.eval.goals) in ((), ("paper",)) else list(cfg.eval.goals)
     for g in goals:
         get_goal(g)
     unknown = [b for b in cfg.baselines if b not in BASELINES]
