@@ -11,7 +11,8 @@ arm, the server snaps the pick pixel to the nearest fabric pixel of the latest p
 the base frame with the calibration, lets the driver plan the motion and checks every waypoint
 against the safety box; a fold that fails the check is refused (status ``out_of_workspace`` with
 the reason) and nothing moves. A resent request (same id) is answered from the record, never run
-twice; a motion request naming an earlier session (sent before this process started) is refused. The server binds 127.0.0.1 unless ``--bind`` says otherwise, and then requires a token
+twice; a motion request naming an earlier session (sent before this process started) is refused.
+The server binds 127.0.0.1 unless ``--bind`` says otherwise, and then requires a token
 (``FOLDRL_SERVER_TOKEN`` or ``--token_file``).
 """
 
