@@ -170,12 +170,12 @@ def test_a_motion_planned_before_a_server_restart_is_refused_and_nothing_moves(f
     client.call("observe")  # the client now plans on this session's picture
     first.kill()
     fold_server(*SIM, port=port)  # the robot side comes back as a new session
+    fold = {"row": RES / 2, "col": RES * 0.2, "angle": 0.0, "distance": 0.13}
     with pytest.raises(FoldServerRestarted, match="restarted"):
-        client.call("fold", {"row": RES / 2, "col": RES * 0.2, "angle": 0.0, "distance": 0.13})
+        client.call("fold", fold)
     other = FoldServerClient(address)
     status = other.call("status")
     assert status["folds_run"] == 0 and status["busy"] is False  # the stale fold never reached the arm
-    fold = {"row": RES / 2, "col": RES * 0.2, "angle": 0.0, "distance": 0.13}
     stale = raw_call(address, req("fold", fold, session="0" * 32))
     assert stale["ok"] is False and stale["error"]["code"] == "stale_session", stale
     assert "0" * 32 in stale["error"]["message"]

@@ -176,8 +176,10 @@ def test_recipes_name_bad_settings(tmp_path):
     assert res.returncode == 2 and "unknown config key --train.stepz" in res.stderr
     res = _run(["recipes/evaluate.py", "--env.resolution=64"])
     assert res.returncode == 2 and "--checkpoint=PATH is required" in res.stderr
-    res = _run(["recipes/train.py", f"--dataset={ROOT / 'datasets' / 'random_sapien_64px_300'},no/such/folds", "--steps=1"])
+    res = _run(["recipes/train.py", f"--dataset={ROOT / 'datasets' / 'random_sapien_64px_300'},no/such/folds", "--steps=1",
+                f"--out={tmp_path / 'train'}"])
     assert res.returncode == 2 and res.stderr.strip() == "error: no fold dataset at no/such/folds (missing metadata.json)", res.stderr
+    assert not (tmp_path / "train").exists()
 
 
 def test_every_evaluating_recipe_takes_paper_for_the_papers_six_goals(tmp_path):

@@ -30,12 +30,14 @@ duplicated. Settings are fixed at creation; opening with other settings is refus
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import os
 import platform
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -312,13 +314,13 @@ class FoldDataset:
         They must share every setting but the seed and the size (env, bins, policy, reset, soft-reset
         interval); the union's settings list the seeds and name the parts (``parts``)."""
         paths = dataset_paths(spec)
+        resolved = [Path(p).resolve() for p in paths]
+        twice = [p for p, r in zip(paths, resolved) if resolved.count(r) > 1]
+        if twice:
+            raise ValueError(f"dataset {twice[0]} is named twice; its transitions would count double")
         datasets = [cls.open(p, damaged=damaged) for p in paths]
         if len(datasets) == 1:
             return datasets[0]
-        resolved = [Path(p).resolve() for p in paths]
-        twice = sorted({str(p) for p in paths if resolved.count(Path(p).resolve()) > 1})
-        if twice:
-            raise ValueError(f"dataset {twice[0]} is named twice; its transitions would count double")
         first = datasets[0]
 
         def kind(settings: dict) -> dict:
@@ -334,16 +336,13 @@ class FoldDataset:
         if empty:
             raise ValueError(f"the dataset at {empty[0]} holds no transitions")
         data = torch.cat([d.storage[: len(d)] for d in datasets])
-        offsets = torch.tensor([0, *[len(d) for d in datasets]]).cumsum(0)
         settings = {**first.metadata["settings"], "size": len(data),
-                    "seed": [d.metadata["settings"]["seed"] for d in datasets], "parts": [str(p) for p in paths]}
-        counters: dict[str, int] = {}
-        for d in datasets:
-            for name, count in d.metadata.get("counters", {}).items():
-                counters[name] = counters.get(name, 0) + int(count)
-        union = cls(Path(",".join(str(p) for p in paths)), {"settings": settings, "counters": counters},
-                    TensorStorage(data), writable=False)
-        union.skipped = torch.cat([d.skipped + int(offsets[i]) for i, d in enumerate(datasets)])
+                    "seed": [d.metadata["settings"]["seed"] for d in datasets], "parts": paths}
+        counters = sum((Counter(d.metadata.get("counters", {})) for d in datasets), Counter())
+        union = cls(Path(",".join(paths)), {"settings": settings, "counters": dict(counters)}, TensorStorage(data),
+                    writable=False)
+        starts = [0, *itertools.accumulate(len(d) for d in datasets)]
+        union.skipped = torch.cat([d.skipped + start for d, start in zip(datasets, starts)])
         return union
 
     @staticmethod

@@ -76,11 +76,15 @@ def eval_env(env_cfg, eval_cfg: EvalConfig):
     return env_cfg.make(seed=eval_cfg.seed, max_folds=max(10, eval_cfg.max_folds))
 
 
+def named_goals(goals) -> tuple[str, ...]:
+    """``--eval.goals`` as goal names: ``paper`` stands for the paper's six goals."""
+    return PAPER_GOALS if tuple(goals) == ("paper",) else tuple(goals)
+
+
 def check_eval(cfg: EvalConfig, env_cfg=None) -> None:
     """Refuse unknown goal or baseline names, and workers that ``env_cfg``'s backend cannot have,
     before any work starts; ``goals`` ``paper`` becomes the paper's six goals (in place)."""
-    if tuple(cfg.goals) == ("paper",):
-        cfg.goals = PAPER_GOALS
+    cfg.goals = named_goals(cfg.goals)
     unknown = [g for g in cfg.goals if g not in GOALS]
     if unknown:
         raise ValueError(f"--eval.goals: unknown goal(s) {unknown}; choose from {list(GOALS)}")

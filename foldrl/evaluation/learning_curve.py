@@ -55,6 +55,7 @@ from foldrl.evaluation.comparison import (
     eval_env,
     evaluate_methods,
     greedy_policy,
+    named_goals,
 )
 from foldrl.evaluation.protocol import STARTS, GoalEvaluation, OracleProgramPolicy, goal_images
 from foldrl.settings import CurveConfig, EvalConfig
@@ -289,7 +290,7 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
     for run in runs:
         if not snapshot_steps(run):
             raise ValueError(f"{run} holds no snapshots/step_<k>.pt (train with --train.snapshots=500,1000,...)")
-    goals = list(PAPER_GOALS) if tuple(cfg.eval.goals) in ((), ("paper",)) else list(cfg.eval.goals)
+    goals = list(named_goals(cfg.eval.goals)) or list(PAPER_GOALS)
     for g in goals:
         get_goal(g)
     unknown = [b for b in cfg.baselines if b not in BASELINES]
