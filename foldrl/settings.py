@@ -12,7 +12,7 @@ from foldrl.agent.action_grid import ActionGrid
 BASELINES = ("random", "oracle", "grid_oracle")  # evaluated beside the learned policies
 CENTRE_BIAS = 4.0  # direction bias of the random policy toward the workspace centre (collection and the baseline)
 
-__all__ = ["AverageConfig", "EnvConfig", "GridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "ExperimentConfig", "COMPARISON", "EXPERIMENT_FIXED",
+__all__ = ["AverageConfig", "EnvConfig", "GridConfig", "NetGridConfig", "CollectConfig", "TrainConfig", "EvalConfig", "ExperimentConfig", "COMPARISON", "EXPERIMENT_FIXED",
            "CurveConfig", "EvaluateConfig", "RandomBaselineConfig", "CalibrateConfig", "CheckConfig", "RecordConfig",
            "ReportConfig", "SweepConfig", "BASELINES", "CENTRE_BIAS", "PRESETS", "PRESET_HELP", "stage_presets", "COLLECT_PRESETS",
            "COLLECT_PRESET_HELP"]
@@ -73,6 +73,21 @@ class GridConfig:
 
     def make(self) -> ActionGrid:
         return ActionGrid(rotations=self.rotations, scales=self.scales, unit_distance=self.unit_distance)
+
+
+@dataclass
+class NetGridConfig(GridConfig):
+    """The bins a trained net acts on: each setting left unset is the net's training grid's, so that a
+    net trained on other bins is evaluated on its own unless a flag says otherwise."""
+
+    rotations: int = 0  # fold directions, evenly spaced (0: the net's training grid's; the paper: 8, 16 at test time)
+    scales: tuple[float, ...] = ()  # image scales, a fold is unit_distance / scale (empty: the net's training grid's)
+    unit_distance: float = 0.0  # fold distance at scale 1, in metres (0: the net's training grid's)
+
+    def make_for(self, trained: ActionGrid) -> ActionGrid:
+        """These bins, with every unset setting taken from ``trained``."""
+        return ActionGrid(rotations=self.rotations or trained.rotations, scales=self.scales or trained.scales,
+                          unit_distance=self.unit_distance or trained.unit_distance)
 
 
 @dataclass
@@ -217,7 +232,7 @@ class EvaluateConfig:
     checkpoint: str = ""  # the trained net to evaluate (a checkpoint.pt or a snapshot)
     ablation_checkpoint: str = ""  # a second net evaluated beside it on its own training grid (e.g. the no-scale one)
     env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
-    grid: GridConfig = field(default_factory=GridConfig)  # the grid the checkpoint's net acts on (test-time bins)
+    grid: NetGridConfig = field(default_factory=NetGridConfig)  # the bins the checkpoint's net acts on (default: its training grid)
     centre_bias: float = CENTRE_BIAS  # direction bias of the random baseline (as in collection)
     test_goals: tuple[str, ...] = ()  # goals the scaled net alone is evaluated on, on --grid and on the 16 x 5 grid
     compute: str = "checkpoint"  # the nets' compute path: checkpoint (the one each trained with), auto, fp32 or bf16

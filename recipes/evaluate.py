@@ -7,7 +7,7 @@
         --ablation_checkpoint=pretrained/sapien_64px/noscale_cql/snapshots/step_2000.pt --env.backend=sapien \\
         --eval.goals=paper --test_goals=edge_22deg,edge_19cm --eval.max_folds=4
 
-The checkpoint's net acts on ``--grid`` (default: the 8 x 3 training grid) on ``--eval.goals``
+The checkpoint's net acts on ``--grid`` (each unset setting: the net's training grid's) on ``--eval.goals``
 (``paper``: the paper's six), beside the baselines. ``--ablation_checkpoint`` adds a second net (e.g.
 the no-scale ablation) on its own training grid. ``--test_goals`` are goals that need bins absent
 from training: the scaled net is evaluated there on ``--grid`` and on the 16 x 5 test-time grid.
@@ -44,8 +44,9 @@ def main(argv=None) -> int:
         check_eval(cfg.eval, cfg.env)
         check_output_folder(cfg.out)
         check_eval(EvalConfig(goals=cfg.test_goals))
-        grid = cfg.grid.make()
-        q = load_q(cfg.checkpoint, cfg.compute, cfg.device).with_grid(grid)
+        q = load_q(cfg.checkpoint, cfg.compute, cfg.device)
+        grid = cfg.grid.make_for(q.grid)
+        q = q.with_grid(grid)
         nets = [(_name(q, grid), q)]
         if cfg.ablation_checkpoint:
             other = load_q(cfg.ablation_checkpoint, cfg.compute, cfg.device)

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from envs import ResetMode, make_env, reset_request
-from envs.goals import PAPER_GOALS, Fold
+from envs.goals import PAPER_GOALS, Fold, get_goal
 from envs.newton_cloth import ClothConfig
-from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, GridGeometry
+from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID, ActionGrid, GridGeometry
 from foldrl.evaluation.comparison import baseline_policies, check_eval, eval_env, evaluate_methods
 from foldrl.evaluation.protocol import OracleProgramPolicy, evaluate_policies, evaluate_policy, results_table, snap_fold
 from foldrl.settings import CENTRE_BIAS, EnvConfig, EvalConfig
@@ -112,6 +112,21 @@ def test_snap_fold_rounds_the_angle_then_keeps_the_crease():
     assert snapped.pick[0] - snapped.distance / 2 == pytest.approx(0.10 - 0.09) and snapped.pick[1] == pytest.approx(0.0)
 
 
+def test_the_grid_oracle_takes_no_bin_whose_pick_leaves_the_towel():
+    """The triangle's 40 cm fold on a grid with 26 and 52 cm bins: 52 cm is nearer, but with the crease
+    kept its pick lies 6 cm past the corner, off the towel (and off a 32 px image), so the grid oracle
+    folds at 26 cm; ``snap_fold`` without a predicate still returns the nearest."""
+    grid = ActionGrid(rotations=8, scales=(1.0, 0.5, 0.25))
+    fold = get_goal("triangle").for_towel(0.30)[0]
+    assert snap_fold(fold, grid).distance == pytest.approx(0.52)
+    assert snap_fold(fold, grid, lambda f: f.distance < 0.5).distance == pytest.approx(0.26)
+    env = make_env("ideal", resolution=32, seed=0)
+    td = env.reset(reset_request(ResetMode.FLAT))
+    action = OracleProgramPolicy(env, "triangle", grid)(td)["action"]
+    assert float(action[3]) == pytest.approx(0.26)
+    assert td["fabric_mask"][round(float(action[0])), round(float(action[1]))]
+
+
 def test_the_oracle_places_its_program_on_the_towel_where_it_lies():
     """With twice the default jitter the programs in fixed workspace coordinates miss their corners
     (``tests/test_goals_and_success.py``); the oracle reads the towel's pose from the first observation."""
@@ -169,6 +184,24 @@ def test_noscale_comparison_and_its_grid_limit(tmp_path):
     bad = _run(["recipes/evaluate.py", f"--checkpoint={out / 'train' / 'checkpoint.pt'}", "--env.resolution=64",
                 "--grid.scales=2,1.5,1,0.667,0.5", "--eval.trials=1"])
     assert bad.returncode == 2 and "cannot be evaluated at" in bad.stderr
+
+
+def test_evaluate_acts_on_the_nets_own_grid_unless_told(tmp_path):
+    """A net trained on other bins than the paper's is evaluated on them by default (it was on the 8 x 3
+    grid whatever it trained on), and a flag replaces only the setting it names."""
+    data, train = tmp_path / "data", tmp_path / "train"
+    res = _run(["recipes/collect.py", "--preset=tiny", "--size=12", "--grid.rotations=4", "--grid.scales=1,0.5",
+                f"--out={data}", "--progress=false", "--sheet_transitions=0"])
+    assert res.returncode == 0, res.stderr
+    res = _run(["recipes/train.py", f"--dataset={data}", "--steps=2", f"--out={train}", "--progress=false", "--logger="])
+    assert res.returncode == 0, res.stderr
+    common = [f"--checkpoint={train / 'checkpoint.pt'}", "--eval.trials=1", "--eval.max_folds=1", "--eval.goals=triangle",
+              "--eval.baselines=grid_oracle", "--eval.progress=false"]
+    for flags, bins in [([], "4x2"), (["--grid.scales=1,0.5,0.25"], "4x3")]:
+        out = tmp_path / f"ev_{bins}"
+        res = _run(["recipes/evaluate.py", *common, *flags, f"--out={out}"])
+        assert res.returncode == 0, res.stderr
+        assert f"| goal | scaled {bins} | grid_oracle |" in (out / "results.md").read_text()
 
 
 def test_recipes_name_bad_settings(tmp_path):

@@ -50,14 +50,17 @@ __all__ = ["OracleProgramPolicy", "snap_fold", "GoalEvaluation", "TrialJournal",
            "images_fingerprint", "policy_fingerprint", "pad_iou_curves", "results_table"]
 
 
-def snap_fold(fold: Fold, grid: ActionGrid) -> Fold:
+def snap_fold(fold: Fold, grid: ActionGrid, can_pick=None) -> Fold:
     """The fold of ``grid`` nearest ``fold``: the angle rounded to the nearest rotation bin, then the
-    distance to the nearest of the grid's distances with the crease kept (``Fold.with_distance``)."""
+    distance to the nearest of the grid's distances with the crease kept (``Fold.with_distance``) whose
+    pick ``can_pick`` (a predicate on the snapped fold) accepts. A distance longer than the fold's moves
+    the pick away from the crease, past the towel's edge for a fold from near it, where no learned policy
+    can pick; with no distance accepted, or no ``can_pick``, the nearest."""
     step = 2 * math.pi / grid.rotations
     angle = (round(fold.angle / step) % grid.rotations) * step
-    distances = grid.distances.tolist()
-    distance = min(distances, key=lambda d: abs(d - fold.distance))
-    return Fold(fold.pick, angle, fold.distance).with_distance(distance)
+    nearest = sorted(grid.distances.tolist(), key=lambda d: abs(d - fold.distance))
+    snapped = [Fold(fold.pick, angle, fold.distance).with_distance(d) for d in nearest]
+    return next((f for f in snapped if can_pick is not None and can_pick(f)), snapped[0])
 
 
 class OracleProgramPolicy(TensorDictModuleBase):
@@ -68,7 +71,8 @@ class OracleProgramPolicy(TensorDictModuleBase):
     With ``grid`` it is the *grid oracle*: each fold snapped to that grid (:func:`snap_fold`) and its
     pick moved to the nearest pixel of the bin's rotated/scaled canvas, so every action is one that a
     learned policy on the grid can choose (``GridGeometry.bins_of`` / ``action_of``): the honest upper
-    bound of a learned policy on that grid."""
+    bound of a learned policy on that grid. A snapped pick must lie on the towel of the episode's first
+    observation, as a learned policy's picks lie on the fabric."""
 
     in_keys = ["fold_count", "fabric_mask"]
     out_keys = ["action"]
@@ -79,10 +83,16 @@ class OracleProgramPolicy(TensorDictModuleBase):
         self.geometry = None if grid is None else GridGeometry(grid, env.camera.resolution)
         self.actions: list = []
 
-    def _action(self, fold: Fold) -> torch.Tensor:
+    def _action(self, fold: Fold, mask: np.ndarray) -> torch.Tensor:
         if self.geometry is None:
             return fold_to_action(self.env, fold)
-        rot, scale, row, col, _ = self.geometry.bins_of(fold_to_action(self.env, snap_fold(fold, self.geometry.grid)))
+
+        def on_towel(f: Fold) -> bool:
+            row, col = (round(float(v)) for v in fold_to_action(self.env, f)[:2])
+            return 0 <= row < mask.shape[0] and 0 <= col < mask.shape[1] and bool(mask[row, col])
+
+        snapped = snap_fold(fold, self.geometry.grid, on_towel)
+        rot, scale, row, col, _ = self.geometry.bins_of(fold_to_action(self.env, snapped))
         return self.geometry.action_of(rot, scale, row, col)[0]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -90,7 +100,7 @@ class OracleProgramPolicy(TensorDictModuleBase):
         if k == 0 or not self.actions:  # a new episode: place the program on the towel where it lies
             mask = tensordict["fabric_mask"].reshape(tensordict["fabric_mask"].shape[-2:]).cpu().numpy()
             folds, _ = place_program(self.env, self.goal, mask)
-            self.actions = [self._action(f) for f in folds]
+            self.actions = [self._action(f, mask) for f in folds]
         tensordict.set("action", self.actions[min(k, len(self.actions) - 1)].clone())
         return tensordict
 
