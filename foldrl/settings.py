@@ -311,7 +311,7 @@ class SweepConfig:
 PRESET_HELP = {
     "paper": "the paper's settings on the analytic env: 200 px, 300 folds, 20k steps (~8 h on a 2-core CPU with bf16)",
     "cpu": "the paper's comparison on the analytic env at 64 px: 300 folds, 1500 steps per method, 10 trials (~20 min)",
-    "sapien": "the main job (./run.sh): the committed 300 physical folds, 1000 steps with the CQL term, two goals (19-34 min on the 2-core CPUs measured)",
+    "sapien": "the main job (./run.sh): the committed 300 physical folds, 600 steps with the CQL term, two goals",
     "tiny": "a smoke run of every stage on the analytic env: 40 folds, 20 steps, 2 trials (~30 s)",
 }
 PRESETS = {
@@ -321,11 +321,13 @@ PRESETS = {
     # ~560 steps, before the policy has learned most goals (measured: 1 goal at 557 steps, 5 at 2000)
     "cpu": {"collect.env.resolution": 64, "train.steps": 1500, "train.early_stop_loss": 0.0, "eval.trials": 10},
     # the main job (./run.sh), sized for a 2-core CPU (< 30 min there): the committed 300-fold physical
-    # dataset (complete, so nothing is collected), 1000 steps of the scaled FCN-DQN with the CQL term on
-    # two threads, and the two goals it learns first on the learning curve (docs/results/learning_curve_
-    # sapien_64px/), 6 trials each beside the random policy and the grid oracle, on two evaluation workers.
+    # dataset (complete, so nothing is collected), 600 steps of the scaled FCN-DQN with the CQL term on
+    # two threads (the fewest measured at which small inward is 10/10 on three training seeds; 1000 took
+    # 33.5 min in all on the slowest CPU), and the two goals it learns first on the learning curve
+    # (docs/results/learning_curve_sapien_64px/), 6 trials each beside the random policy and the grid
+    # oracle, on two evaluation workers.
     "sapien": {"collect.env.backend": "sapien", "collect.env.resolution": 64, "collect.size": 300,
-               "collect.out": "datasets/random_sapien_64px_300", "train.steps": 1000, "train.early_stop_loss": 0.0,
+               "collect.out": "datasets/random_sapien_64px_300", "train.steps": 600, "train.early_stop_loss": 0.0,
                "train.cql_weight": 0.3, "train.cql_temperature": 0.1, "train.cql_other_bins": 3, "train.threads": 2,
                "eval.trials": 6, "eval.max_folds": 4, "eval.goals": ("small_inward", "double_inward"),
                "eval.baselines": ("random", "grid_oracle"), "eval.workers": 2, "fine_grid": False, "ablation": False},
