@@ -60,7 +60,9 @@ def snap_fold(fold: Fold, grid: ActionGrid, can_pick=None) -> Fold:
     angle = (round(fold.angle / step) % grid.rotations) * step
     nearest = sorted(grid.distances.tolist(), key=lambda d: abs(d - fold.distance))
     snapped = [Fold(fold.pick, angle, fold.distance).with_distance(d) for d in nearest]
-    return next((f for f in snapped if can_pick is not None and can_pick(f)), snapped[0])
+    if can_pick is None:
+        return snapped[0]
+    return next((f for f in snapped if can_pick(f)), snapped[0])
 
 
 class OracleProgramPolicy(TensorDictModuleBase):
