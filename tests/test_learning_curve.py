@@ -78,11 +78,12 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     assert table.count("| scaled (scaled) | ") == 2 and " · " in table
     # a result without the pick diagnostics gets them again, without evaluating its trials again
     saved = json.loads((out / "scaled" / "step_6.json").read_text())
-    journal = (out / "trials").stat().st_mtime_ns, sorted(p.name for p in (out / "trials").iterdir())
+    journals = lambda: [(d.stat().st_mtime_ns, sorted(p.name for p in d.iterdir())) for d in (out / "trials", out / "scaled" / "trials")]  # noqa: E731
+    journal = journals()
     (out / "scaled" / "step_6.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "grid_goal_diagnostic"}))
     run_learning_curve(cfg)
     assert json.loads((out / "scaled" / "step_6.json").read_text()) == saved
-    assert ((out / "trials").stat().st_mtime_ns, sorted(p.name for p in (out / "trials").iterdir())) == journal
+    assert journals() == journal
     # a result without the data-side diagnostic gets it, without evaluating the trials again
     saved = json.loads((out / "scaled" / "step_2.json").read_text())
     (out / "scaled" / "step_2.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "goal_discrimination"}))
@@ -100,6 +101,30 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     # goal images of other settings are refused, naming the file
     with pytest.raises(ValueError, match="goal_images.npz holds the goal images of other settings"):
         run_learning_curve(CurveConfig(**{**cfg.__dict__, "env": EnvConfig(backend="ideal", resolution=32, towel_size=0.28)}))
+
+
+def test_two_runs_of_one_method_keep_their_own_trial_journals(trained, tmp_path):
+    root, run, _ = trained
+    other = tmp_path / "scaled_seed1"  # the same method trained again with another seed: another policy
+    train(TrainConfig(dataset=str(root / "ds"), out=str(other), steps=2, snapshots=(2,), seed=1, progress=False,
+                      early_stop_loss=0.0))
+    out = tmp_path / "lc"
+    cfg = CurveConfig(runs=(str(run), str(other)), env=EnvConfig(backend="ideal", resolution=32),
+                      eval=EvalConfig(trials=1, max_folds=1, goals=("triangle",), seed=1, progress=False),
+                      baselines=(), steps=(2,), out=str(out))
+    run_learning_curve(cfg)
+    # the first run's finished trials survive the second's evaluation (a shared journal was replaced)
+    headers = [json.loads(p.read_text().splitlines()[0])["settings"] for p in out.glob("**/scaled_step_2.jsonl")]
+    assert len({h["policy"] for h in headers}) == 2 and all(h["method"] == "scaled step 2" for h in headers)
+    assert sorted(p["run"] for p in run_learning_curve(cfg)) == sorted([str(run), str(other)])
+    # runs told apart by their folder's name: two folders of one name are refused before anything is written
+    twin = tmp_path / "elsewhere" / run.name
+    twin.parent.mkdir()
+    (twin / "snapshots").mkdir(parents=True)
+    (twin / "snapshots" / "step_2.pt").write_bytes(snapshot_steps(run)[2].read_bytes())
+    with pytest.raises(ValueError, match=r"run folders named \['scaled'\] would share results"):
+        run_learning_curve(CurveConfig(**{**cfg.__dict__, "runs": (str(run), str(twin)), "out": str(tmp_path / "o")}))
+    assert not (tmp_path / "o").exists()
 
 
 def test_the_crease_shift_is_the_picks_move_along_the_fold():

@@ -5,6 +5,9 @@ evaluated under the protocol, beside the baselines, as a table and a plot of suc
 run in ``cfg.runs`` on the same goal images and trial seed, and the baselines once. Each result is
 written as it finishes (``<out>/<run>/step_<k>.json``, ``<out>/baselines/<name>.json``), so an
 interrupted curve resumes where it stopped and a longer training run only adds its new snapshots.
+The finished trials of an evaluation under way are journalled beside its results
+(``<out>/<run>/trials/``, ``<out>/trials/`` for the baselines), so that runs of one method in one
+curve never share a journal; runs are told apart by their folder's name, which must differ.
 Each result records how its trials were seeded (``starts``); a folder holding results of the earlier
 seeding (one random stream through all trials) is refused new ones, so a curve never mixes the two.
 The goal images are made once and kept in ``<out>/goal_images.npz`` (on the physical backend every
@@ -287,6 +290,11 @@ def _validate(cfg: CurveConfig) -> tuple[list[Path], list[str]]:
         raise ValueError("--runs=DIR[,DIR...] is required (training folders with snapshots/), or --baselines alone")
     check_output_folder(cfg.out, "--out")
     runs = [Path(r) for r in cfg.runs]
+    names = [run.name for run in runs]
+    clash = sorted({n for n in names if names.count(n) > 1} | ({"baselines", "trials"} & set(names)))
+    if clash:  # each run's results live in <out>/<its folder's name>/
+        raise ValueError(f"--runs: run folders named {clash} would share results in --out "
+                         "(each needs its own name, not 'baselines' or 'trials')")
     for run in runs:
         if not snapshot_steps(run):
             raise ValueError(f"{run} holds no snapshots/step_<k>.pt (train with --train.snapshots=500,1000,...)")
@@ -336,8 +344,8 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
         images = _goal_images(env, cfg, goals, out)
         eval_cfg = EvalConfig(**{**config_to_dict(cfg.eval), "goals": tuple(goals)})
 
-        def evaluate(name, make):
-            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images, journal_dir=out / "trials",
+        def evaluate(name, make, journal_dir):
+            return evaluate_methods(env, {name: make}, eval_cfg, goals_pixels=images, journal_dir=journal_dir,
                                     env_cfg=cfg.env)[name]
 
         def snapshot_q(path: Path) -> PixelQ:
@@ -355,7 +363,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
             q = snapshot_q(path)
             grid = q.grid
             method = "scaled" if q.scaled else "noscale"
-            res = evaluate(f"{method} step {step}", greedy_policy(q))
+            res = evaluate(f"{method} step {step}", greedy_policy(q), out / run.name / "trials")
             _write_json(out / run.name / f"step_{step}.json", {"run": str(run), "method": method, "step": step,
                                                                "trials": cfg.eval.trials, "starts": STARTS,
                                                                "successes": _counts(res),
@@ -366,7 +374,7 @@ def run_learning_curve(cfg: CurveConfig) -> list[dict]:
                 grid = load_q(next(iter(snapshot_steps(runs[0]).values())), cfg.compute).grid if runs else TRAIN_GRID
             make = baseline_policies(grid, cfg.centre_bias, (name,))[name]
             _write_json(out / "baselines" / f"{name}.json",
-                        {"method": name, "trials": cfg.eval.trials, "starts": STARTS, "successes": _counts(evaluate(name, make))})
+                        {"method": name, "trials": cfg.eval.trials, "starts": STARTS, "successes": _counts(evaluate(name, make, out / "trials"))})
     finally:
         env.close()
     return write_curve(out, goals)
