@@ -78,7 +78,9 @@ def test_the_learning_curve_evaluates_each_snapshot_once_and_resumes(trained):
     assert table.count("| scaled (scaled) | ") == 2 and " · " in table
     # a result without the pick diagnostics gets them again, without evaluating its trials again
     saved = json.loads((out / "scaled" / "step_6.json").read_text())
-    journals = lambda: [(d.stat().st_mtime_ns, sorted(p.name for p in d.iterdir())) for d in (out / "trials", out / "scaled" / "trials")]  # noqa: E731
+    def journals():  # the baselines' journals and the run's
+        return [(d.stat().st_mtime_ns, sorted(p.name for p in d.iterdir())) for d in (out / "trials", out / "scaled" / "trials")]
+
     journal = journals()
     (out / "scaled" / "step_6.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "grid_goal_diagnostic"}))
     run_learning_curve(cfg)
