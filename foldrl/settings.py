@@ -157,10 +157,12 @@ class TrainConfig:
     cql_weight: float = 0.0  # weight of the discrete CQL term on goal-reaching samples (0: the paper's plain DQN)
     cql_temperature: float = 1.0  # of the CQL term's logsumexp (1: TorchRL's DiscreteCQLLoss; small: near a max)
     cql_other_bins: int = 0  # bins beside the taken one whose picks the CQL term also runs over (drawn per sample)
+    coverage_power: float = 0.0  # sample transitions in proportion to the share of the flat towel their observation shows, to this power (0: uniformly, the paper)
     early_stop_loss: float = 0.05  # stop once the mean TD loss over the window is below this (0: never; the paper: 0.05)
     early_stop_window: int = 500  # steps the early-stop mean runs over
     augment_rotation_deg: float = 3.0  # random rotation of each sample, up to this (augmentation)
     augment_shift_m: float = 0.005  # random shift of each sample, up to this, in metres
+    augment_mirror: bool = False  # also reflect half the samples left to right, fold angle phi -> pi - phi (not the paper's)
     checkpoint_every: int = 500  # steps between checkpoints (a kill loses at most these)
     snapshots: tuple[int, ...] = ()  # steps whose policy is also kept, as <out>/snapshots/step_<k>.pt (learning curves)
     seed: int = 0  # network initialisation, sampling, relabelling and augmentation

@@ -280,6 +280,40 @@ def test_flagged_transitions_are_kept_but_never_sampled(tmp_path):
     assert (batch["next", "fold_status"] != int(FoldStatus.SIM_UNSTABLE)).all()
 
 
+def test_coverage_weighted_sampling_draws_each_transition_in_proportion_to_the_towel_it_shows(tmp_path):
+    """With coverage_power p each usable transition is drawn with probability proportional to its
+    observation's share of the flat towel to the power p; flagged ones still never; p = 0 stays uniform."""
+    from envs import FoldStatus
+
+    collect(_cfg(tmp_path / "ds", "--size=12"))
+    ds = FoldDataset.open(tmp_path / "ds", writable=True)
+    row = ds.storage[5:6].clone()
+    row["next", "fold_status"] = torch.tensor([[int(FoldStatus.SIM_UNSTABLE)]])
+    row["checksum"] = transition_checksums(row)
+    ds.storage.set(torch.tensor([5]), row)
+    ds.end_session()
+    ds = FoldDataset.open(tmp_path / "ds")
+    env = ds.metadata["settings"]["env"]
+    flat = (env["towel_size"] * env["resolution"] / env["workspace_size"]) ** 2
+    masks = ds.storage[: len(ds)]["fabric_mask"]
+    coverage = ds.coverage()
+    assert torch.allclose(coverage, (masks.flatten(1).sum(1) / flat).clamp(max=1.0).double())
+    assert coverage[0] > 0.95 and coverage.min() < 0.7  # a flat start, and folded states beside it
+    keep = ds.usable()
+    expected = coverage[keep] ** 2 / (coverage[keep] ** 2).sum()
+    actions = ds.storage[: len(ds)]["action"][keep]
+    for power, want in ((2.0, expected), (0.0, torch.full_like(expected, 1 / len(keep)))):
+        buffer = ds.sampler_buffer(100, coverage_power=power, generator=torch.Generator().manual_seed(0))
+        counts = torch.zeros(len(keep))
+        for _ in range(100):
+            drawn = buffer.sample()["action"]
+            counts += (drawn[:, None, :] == actions[None]).all(-1).sum(0)
+        assert counts.sum() == 10_000  # every draw is one of the usable transitions
+        assert (counts / counts.sum() - want).abs().max() < 0.02, (power, counts / counts.sum(), want)
+    with pytest.raises(ValueError, match="coverage_power must be a finite number >= 0, got -1"):
+        ds.sampler_buffer(10, coverage_power=-1)
+
+
 def test_datasets_of_one_kind_read_as_one_and_others_are_refused_by_name(tmp_path):
     collect(_cfg(tmp_path / "a", "--size=10", "--sheet_transitions=0"))
     collect(_cfg(tmp_path / "b", "--size=15", "--seed=1", "--sheet_transitions=0"))

@@ -6,12 +6,12 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import HardUpdate
 
-from foldrl.agent.action_grid import TRAIN_GRID
+from foldrl.agent.action_grid import TRAIN_GRID, GridGeometry
 from foldrl.agent.checkpoints import CheckpointError, load_checkpoint
 from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ, observation_input
-from foldrl.agent.relabel import HindsightGoals, RandomRigidShift
+from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift
 from foldrl.agent.training import TrainConfig, load_q, train
 from foldrl.config import parse_config
 from foldrl.data.collection import collect
@@ -181,6 +181,37 @@ def test_augmentation_moves_images_and_pick_together():
     assert torch.equal(out["action"][:, 2:], action[:, 2:])  # angle and distance stay on their bins
 
 
+def test_a_mirrored_sample_is_the_taken_folds_canvas_reflected_across_the_fold(dataset):
+    """Reflecting a sample left to right (phi -> pi - phi) gives, in the taken bin's canvas, the
+    original canvas reflected across the fold's line: the fold's own direction and distance are kept,
+    the pick's canvas pixel moves to the reflected row, and the goal, next observation and masks
+    move with the observation."""
+    batch = dataset.storage[:12].clone()
+    batch.set("goal_pixels", batch["next", "pixels"].clone())
+    geometry = GridGeometry(TRAIN_GRID, 32, scaled=True)
+    mirrored = RandomMirror(TRAIN_GRID.rotations, p=1.0, seed=0)(batch.clone())
+    rot, scale = geometry.bins_of(batch["action"])[:2]
+    rot_m, scale_m = geometry.bins_of(mirrored["action"])[:2]
+    assert torch.equal(scale_m, scale) and torch.equal(rot_m, torch.remainder(4 - rot, 8))
+    assert torch.equal(mirrored["rotation_index"].reshape(-1), rot_m)
+    row_t, col_t = geometry.to_transformed(batch["action"][:, 0], batch["action"][:, 1], rot, scale)
+    row_m, col_m = geometry.to_transformed(mirrored["action"][:, 0], mirrored["action"][:, 1], rot_m, scale)
+    sizes = torch.tensor(geometry.canvas_sizes, dtype=torch.float64)[scale]
+    assert torch.allclose(col_m, col_t, atol=1e-4) and torch.allclose(row_m, sizes - 1 - row_t, atol=1e-4)
+    for key in ("pixels", ("next", "pixels"), "goal_pixels", "fabric_mask", ("next", "fabric_mask")):
+        assert torch.equal(mirrored[key], batch[key].flip(2))
+    for b in range(12):
+        j = int(scale[b])
+        image = batch["pixels"][b : b + 1].permute(0, 3, 1, 2).float()
+        canvas = geometry.warp(image, rot[b : b + 1], j)
+        canvas_m = geometry.warp(mirrored["pixels"][b : b + 1].permute(0, 3, 1, 2).float(), rot_m[b : b + 1], j)
+        assert (canvas_m - canvas.flip(2)).abs().max() < 1e-2
+    unchanged = RandomMirror(TRAIN_GRID.rotations, p=0.0, seed=0)(batch.clone())
+    assert torch.equal(unchanged["action"], batch["action"]) and torch.equal(unchanged["pixels"], batch["pixels"])
+    with pytest.raises(ValueError, match="even number of rotation bins .*got 5"):
+        RandomMirror(5)
+
+
 def test_loss_reads_the_taken_pixel_and_targets_use_the_target_network(dataset):
     q = PixelQ(FoldFCN(), TRAIN_GRID, 32)
     loss = FoldDQNLoss(q, gamma=0.5)
@@ -248,6 +279,20 @@ def test_training_on_two_datasets_draws_from_both_and_resumes_exactly(dataset, t
     assert meta["dataset_settings"]["parts"] == [str(dataset.path), str(out)]
     with pytest.raises(ValueError, match="another method or dataset"):  # its checkpoint is not the other data's
         train(TrainConfig(out=str(tmp_path / "straight"), steps=12, **{**base, "dataset": str(dataset.path)}))
+
+
+@pytest.mark.parametrize("option, default", [({"coverage_power": 1.0}, {"coverage_power": 0.0}),
+                                             ({"augment_mirror": True}, {"augment_mirror": False})])
+def test_weighted_or_mirrored_training_resumes_exactly_and_differs_from_the_default(dataset, tmp_path, option, default):
+    base = dict(dataset=str(dataset.path), checkpoint_every=3, progress=False, early_stop_window=1000, **option)
+    train(TrainConfig(out=str(tmp_path / "straight"), steps=8, **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), steps=4, **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), steps=8, **base))
+    assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
+    plain = train(TrainConfig(out=str(tmp_path / "default"), steps=8, **{**base, **default}))
+    assert plain.steps == 8 and _losses(tmp_path / "default") != _losses(tmp_path / "straight")
+    config = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")["meta"]["config"]
+    assert all(config[k] == v for k, v in option.items())
 
 
 def test_resume_across_a_target_update_inside_the_early_stop_window_is_exact(dataset, tmp_path):
@@ -319,5 +364,8 @@ def test_training_refuses_bad_settings(dataset, tmp_path):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "c"), cql_weight=0.3, cql_temperature=-1.0, steps=1,
                           progress=False))
     assert not (tmp_path / "c").exists()
+    with pytest.raises(ValueError, match="coverage_power must be a finite number >= 0, got -0.5"):
+        train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "w"), coverage_power=-0.5, steps=1, progress=False))
+    assert not (tmp_path / "w").exists()
     with pytest.raises(FileNotFoundError, match="no fold dataset"):
         train(TrainConfig(dataset=str(tmp_path / "nothing"), out=str(tmp_path / "y"), steps=1, progress=False))

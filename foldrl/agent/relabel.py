@@ -14,6 +14,11 @@ relabelling when the storage holds no episode boundary -- the random datasets he
 ``RandomRigidShift`` moves observation, next observation and goal by one small random rotation
 and translation about the image centre, and the pick pixel with them; fold angle and distance stay
 on their bins (the paper's "small random translation and rotation noise").
+
+``RandomMirror`` (an extension, off by default) reflects a sample left to right: observation, next
+observation, goal and masks, the pick pixel with them, and the fold's angle phi to pi - phi, which
+lies on the grid when the rotation bins are even in number. Folding cloth is mirror-symmetric, so
+the reflected transition is one the robot could have made.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from tensordict import TensorDictBase
 from torch.nn import functional as F
 from torchrl.envs.transforms import Transform
 
-__all__ = ["HindsightGoals", "RandomRigidShift"]
+__all__ = ["HindsightGoals", "RandomMirror", "RandomRigidShift"]
 
 
 class HindsightGoals(Transform):
@@ -104,6 +109,44 @@ class RandomRigidShift(Transform):
         action[:, 1] = (c + nx + sx).clamp(-0.5, res - 0.5)
         action[:, 0] = (c + ny + sy).clamp(-0.5, res - 0.5)
         tensordict.set("action", action)
+        return tensordict
+
+    _call = forward
+
+
+class RandomMirror(Transform):
+    """Reflects each sample left to right with probability ``p`` (its own coin), as described above."""
+
+    IMAGE_KEYS = ("pixels", ("next", "pixels"), "goal_pixels", ("next", "goal_pixels"), "fabric_mask", ("next", "fabric_mask"))
+
+    def __init__(self, rotations: int, p: float = 0.5, seed: int | None = None) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        if rotations < 2 or rotations % 2:
+            raise ValueError(f"mirroring needs an even number of rotation bins (phi -> pi - phi), got {rotations!r}")
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"p must be in [0, 1], got {p!r}")
+        self.rotations, self.p = int(rotations), float(p)
+        self.generator = torch.Generator()
+        self.generator.manual_seed(torch.seed() if seed is None else int(seed))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = tensordict.batch_size[0]
+        flip = torch.rand(n, generator=self.generator) < self.p
+        if not flip.any():
+            return tensordict
+        for key in self.IMAGE_KEYS:
+            if key in tensordict.keys(include_nested=True):
+                images = tensordict[key]  # [N, H, W(, C)]: the width is dim 2
+                tensordict.set(key, torch.where(flip.view(-1, *[1] * (images.dim() - 1)), images.flip(2), images))
+        width = tensordict["pixels"].shape[2]
+        action = tensordict["action"].clone()
+        action[flip, 1] = (width - 1) - action[flip, 1]
+        action[flip, 2] = torch.remainder(math.pi - action[flip, 2], 2 * math.pi)
+        tensordict.set("action", action)
+        if "rotation_index" in tensordict.keys():
+            rot = tensordict["rotation_index"]
+            mirrored = torch.remainder(self.rotations // 2 - rot, self.rotations)
+            tensordict.set("rotation_index", torch.where(flip.view(-1, *[1] * (rot.dim() - 1)) & (rot >= 0), mirrored, rot))
         return tensordict
 
     _call = forward

@@ -36,9 +36,9 @@ from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, check_device, cho
 from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ
-from foldrl.agent.relabel import HindsightGoals, RandomRigidShift
+from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift
 from foldrl.config import check_output_folder, config_to_dict
-from foldrl.data.dataset import DAMAGED_CHOICES, FoldDataset
+from foldrl.data.dataset import DAMAGED_CHOICES, FoldDataset, check_coverage_power
 from foldrl.evaluation.reporting import plot_loss_curve
 from foldrl.interrupts import StepBoundary
 from foldrl.run_logger import check_logger, make_logger
@@ -142,6 +142,7 @@ def check_train_config(cfg: TrainConfig) -> None:
         )
     if not cfg.cql_weight >= 0 or not cfg.cql_temperature > 0:
         raise ValueError(f"cql_weight must be >= 0 and cql_temperature > 0, got {cfg.cql_weight!r} and {cfg.cql_temperature!r}")
+    check_coverage_power(cfg.coverage_power)
     if cfg.damaged not in DAMAGED_CHOICES:
         raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {cfg.damaged!r}")
     if cfg.compute not in COMPUTE_CHOICES:
@@ -167,6 +168,9 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         raise ValueError(f"the dataset at {cfg.dataset} holds {len(dataset)} transitions; training needs at least 2")
     settings = dataset.metadata["settings"]
     grid = ActionGrid(**settings["grid"])
+    if cfg.augment_mirror and grid.rotations % 2:
+        raise ValueError(f"augment_mirror needs an even number of rotation bins (phi -> pi - phi); the dataset's grid has "
+                         f"{grid.rotations}")
     if not 0 <= cfg.cql_other_bins < grid.rotations * len(grid.scales):
         raise ValueError(f"cql_other_bins must be in [0, {grid.rotations * len(grid.scales) - 1}] for the dataset's "
                          f"{grid.rotations}x{len(grid.scales)} grid, got {cfg.cql_other_bins!r}")
@@ -190,8 +194,12 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     optimiser = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     her = HindsightGoals(dataset.storage, ratio=cfg.her_ratio, seed=cfg.seed + 1)
     augment = RandomRigidShift(cfg.augment_rotation_deg, cfg.augment_shift_m / pixel_size, seed=cfg.seed + 2)
-    buffer = dataset.sampler_buffer(cfg.batch_size)
+    sampling = torch.Generator().manual_seed(cfg.seed + 3)
+    buffer = dataset.sampler_buffer(cfg.batch_size, coverage_power=cfg.coverage_power, generator=sampling)
+    mirror = RandomMirror(grid.rotations, p=0.5, seed=cfg.seed + 4) if cfg.augment_mirror else None
     buffer.append_transform(her)
+    if mirror is not None:
+        buffer.append_transform(mirror)
     buffer.append_transform(augment)
     meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "dataset": str(cfg.dataset),
             "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name, "device": str(device)}
@@ -207,6 +215,10 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         torch.set_rng_state(state["rng"]["torch"])
         her.generator.set_state(state["rng"]["her"])
         augment.generator.set_state(state["rng"]["augment"])
+        if mirror is not None and "mirror" in state["rng"]:
+            mirror.generator.set_state(state["rng"]["mirror"])
+        if "sampling" in state["rng"]:  # absent from checkpoints of runs that sampled uniformly (torch's own generator)
+            sampling.set_state(state["rng"]["sampling"])
         step, recent = state["step"], deque(state["recent"], maxlen=cfg.early_stop_window)
         paper_stop_step = state.get("paper_stop_step")
         # a run that stopped early stays stopped only under a rule that still fires: resumed with a
@@ -222,7 +234,8 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
                 "loss_module": loss_module.state_dict(),
                 "optimiser": optimiser.state_dict(),
                 "updater_counter": updater.counter,
-                "rng": {"torch": torch.get_rng_state(), "her": her.generator.get_state(), "augment": augment.generator.get_state()},
+                "rng": {"torch": torch.get_rng_state(), "her": her.generator.get_state(), "augment": augment.generator.get_state(),
+                        "sampling": sampling.get_state(), **({"mirror": mirror.generator.get_state()} if mirror else {})},
                 "step": step,
                 "recent": list(recent),
                 "stopped_early": stopped_early,

@@ -45,13 +45,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
+from torchrl.data.replay_buffers.samplers import PrioritizedSampler
 
 from envs import FoldStatus
 
 UNUSABLE_STATUSES = (FoldStatus.SIM_UNSTABLE, FoldStatus.ROBOT_ERROR, FoldStatus.ABORTED)
 
 __all__ = ["FoldDataset", "DatasetSettingsError", "DatasetDamagedError", "RECORD_KEYS", "DAMAGED_CHOICES",
-           "dataset_paths", "describe_differences", "software_versions", "transition_checksums"]
+           "check_coverage_power", "dataset_paths", "describe_differences", "software_versions", "transition_checksums"]
 
 FORMAT_VERSION = 2  # 2: a checksum per transition
 RECORD_KEYS = (
@@ -68,6 +69,12 @@ RECORD_KEYS = (
 
 
 DAMAGED_CHOICES = ("stop", "skip")
+
+
+def check_coverage_power(power: float) -> None:
+    """Refuse a sampling power that gives no distribution (negative, infinite or not a number)."""
+    if not (power >= 0 and math.isfinite(power)):
+        raise ValueError(f"coverage_power must be a finite number >= 0, got {power!r}")
 
 
 class DatasetSettingsError(ValueError):
@@ -437,18 +444,38 @@ class FoldDataset:
         bad[self.skipped] = True
         return torch.nonzero(~bad).reshape(-1)
 
-    def sampler_buffer(self, batch_size: int, transform=None) -> TensorDictReplayBuffer:
-        """A replay buffer sampling uniformly from this dataset's usable transitions (read only): the
-        on-disk storage itself, or an in-memory copy of the usable ones where some are flagged."""
+    def coverage(self) -> torch.Tensor:
+        """Per transition, the share of the flat towel's area that its observation shows: fabric
+        pixels over the flat towel's (towel size over pixel size, squared), capped at 1."""
+        env = self.metadata["settings"]["env"]
+        flat_pixels = (float(env["towel_size"]) * int(env["resolution"]) / float(env["workspace_size"])) ** 2
+        masks = self.storage[: len(self)]["fabric_mask"]
+        return (masks.flatten(1).sum(1).double() / flat_pixels).clamp(max=1.0)
+
+    def sampler_buffer(self, batch_size: int, transform=None, *, coverage_power: float = 0.0,
+                       generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
+        """A replay buffer sampling from this dataset's usable transitions (read only): the on-disk
+        storage itself, or an in-memory copy of the usable ones where some are flagged. Uniformly by
+        default; with ``coverage_power`` p > 0 each transition in proportion to its observation's
+        :meth:`coverage` to the power p (floored at 1%, so that every one can be drawn), by
+        TorchRL's ``PrioritizedSampler`` with fixed priorities drawing from ``generator``."""
+        check_coverage_power(coverage_power)
         keep = self.usable()
         if len(keep) == 0:
             raise ValueError(f"{self.path} has no usable transitions (fold statuses: {self.status_counts()})")
         if len(keep) == len(self):
-            rb = TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size)
+            storage = self.storage
         else:
-            subset = LazyTensorStorage(len(keep))
-            subset.set(torch.arange(len(keep)), self.storage[keep])
-            rb = TensorDictReplayBuffer(storage=subset, batch_size=batch_size)
+            storage = LazyTensorStorage(len(keep))
+            storage.set(torch.arange(len(keep)), self.storage[keep])
+        if coverage_power == 0:
+            rb = TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
+        else:
+            # beta 0: no importance weights; the sampled distribution itself is the point
+            sampler = PrioritizedSampler(len(keep), alpha=1.0, beta=0.0)
+            rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size, generator=generator)
+            weights = self.coverage()[keep].clamp(min=0.01) ** coverage_power
+            sampler.update_priority(torch.arange(len(keep)), weights.float())
         if transform is not None:
             rb.append_transform(transform)
         return rb
