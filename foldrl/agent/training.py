@@ -168,9 +168,8 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         raise ValueError(f"the dataset at {cfg.dataset} holds {len(dataset)} transitions; training needs at least 2")
     settings = dataset.metadata["settings"]
     grid = ActionGrid(**settings["grid"])
-    if cfg.augment_mirror and grid.rotations % 2:
-        raise ValueError(f"augment_mirror needs an even number of rotation bins (phi -> pi - phi); the dataset's grid has "
-                         f"{grid.rotations}")
+    # built here, before any output exists: it refuses an odd number of rotation bins by value
+    mirror = RandomMirror(grid.rotations, p=0.5, seed=cfg.seed + 4) if cfg.augment_mirror else None
     if not 0 <= cfg.cql_other_bins < grid.rotations * len(grid.scales):
         raise ValueError(f"cql_other_bins must be in [0, {grid.rotations * len(grid.scales) - 1}] for the dataset's "
                          f"{grid.rotations}x{len(grid.scales)} grid, got {cfg.cql_other_bins!r}")
@@ -196,7 +195,6 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     augment = RandomRigidShift(cfg.augment_rotation_deg, cfg.augment_shift_m / pixel_size, seed=cfg.seed + 2)
     sampling = torch.Generator().manual_seed(cfg.seed + 3)
     buffer = dataset.sampler_buffer(cfg.batch_size, coverage_power=cfg.coverage_power, generator=sampling)
-    mirror = RandomMirror(grid.rotations, p=0.5, seed=cfg.seed + 4) if cfg.augment_mirror else None
     buffer.append_transform(her)
     if mirror is not None:
         buffer.append_transform(mirror)
@@ -217,7 +215,7 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         augment.generator.set_state(state["rng"]["augment"])
         if mirror is not None and "mirror" in state["rng"]:
             mirror.generator.set_state(state["rng"]["mirror"])
-        if "sampling" in state["rng"]:  # absent from checkpoints of runs that sampled uniformly (torch's own generator)
+        if "sampling" in state["rng"]:  # absent from checkpoints written before coverage sampling existed
             sampling.set_state(state["rng"]["sampling"])
         step, recent = state["step"], deque(state["recent"], maxlen=cfg.early_stop_window)
         paper_stop_step = state.get("paper_stop_step")
