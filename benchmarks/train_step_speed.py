@@ -13,6 +13,7 @@ of the analytic env.
     python benchmarks/train_step_speed.py --res 64 --no-bf16   # skip the bf16 column (slow on AVX2-only CPUs)
     python benchmarks/train_step_speed.py --states physical --no-bf16
     python benchmarks/train_step_speed.py --states physical --device cuda   # the CUDA rows beside the CPU's
+    python benchmarks/train_step_speed.py --states physical --res 200 --dilation 3   # the wider network's step beside
 
 The last table is the greedy action on the test-time 16 x 5 grid (one state: the flat towel of the
 first batch, which fills its canvases, so the crop saves least there) on the path chosen here,
@@ -110,9 +111,10 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int, crop: bool = False, device: str = "cpu") -> float:
+def time_steps(resolution: int, fast: bool, batch: TensorDict, steps: int, crop: bool = False, device: str = "cpu",
+               dilation: int = 1) -> float:
     torch.manual_seed(0)
-    loss = FoldDQNLoss(PixelQ(FoldFCN(), TRAIN_GRID, resolution, fast=fast, crop=crop).to(device))
+    loss = FoldDQNLoss(PixelQ(FoldFCN(dilation=dilation), TRAIN_GRID, resolution, fast=fast, crop=crop).to(device))
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
 
     def one():
@@ -169,7 +171,11 @@ def main() -> None:
     parser.add_argument("--states", choices=("analytic", "physical"), default="analytic",
                         help="where the batch's states come from (physical: the committed 64 px dataset, resized)")
     parser.add_argument("--device", default="", help="also time the step and the greedy action on this device (e.g. cuda)")
+    parser.add_argument("--dilation", type=int, default=1,
+                        help="also time the step as trained with the network's last encoder convolution dilated this much")
     args = parser.parse_args()
+    if args.dilation < 1:
+        parser.error(f"--dilation must be >= 1, got {args.dilation}")
     if args.device:
         try:
             check_device(args.device)
@@ -202,14 +208,18 @@ def main() -> None:
         cropped = time_steps(res, False, batch, args.steps, crop=True)
         half = batch_for(res, terminal=5, states=args.states)
         gpu = time_steps(res, gpu_path.fast, half, args.steps, crop=True, device=args.device) if args.device else None
-        rows.append((res, slow, cropped, time_steps(res, path.fast, half, args.steps, crop=True), gpu))
+        now = time_steps(res, path.fast, half, args.steps, crop=True)
+        wide = time_steps(res, path.fast, half, args.steps, crop=True, dilation=args.dilation) if args.dilation > 1 else None
+        rows.append((res, slow, cropped, now, gpu, wide))
     gpu_head = f" {args.device}: {gpu_path.name}, cropped, 5 of 10 terminal | speed-up |" if args.device else ""
+    wide_head = f" as trained, dilation {args.dilation} | its cost against dilation 1 |" if args.dilation > 1 else ""
     print(f"\n| px | reference: fp32, whole canvases, all 10 bootstrapped, s/step | fp32, cropped, all bootstrapped | crop speed-up "
-          f"| as trained: {path.name}, cropped, 5 of 10 terminal | speed-up |{gpu_head}")
-    print("|---|---|---|---|---|---|" + ("---|---|" if args.device else ""))
-    for res, ref, cropped, now, gpu in rows:
+          f"| as trained: {path.name}, cropped, 5 of 10 terminal | speed-up |{gpu_head}{wide_head}")
+    print("|---|---|---|---|---|---|" + ("---|---|" if args.device else "") + ("---|---|" if args.dilation > 1 else ""))
+    for res, ref, cropped, now, gpu, wide in rows:
         gpu_cells = f" {gpu:.3f} | {ref / gpu:.1f}x |" if gpu is not None else ""
-        print(f"| {res} | {ref:.2f} | {cropped:.2f} | {ref / cropped:.2f}x | {now:.2f} | {ref / now:.2f}x |{gpu_cells}")
+        wide_cells = f" {wide:.2f} | {wide / now:.2f}x |" if wide is not None else ""
+        print(f"| {res} | {ref:.2f} | {cropped:.2f} | {ref / cropped:.2f}x | {now:.2f} | {ref / now:.2f}x |{gpu_cells}{wide_cells}")
     print(f"\ngreedy action, {TEST_GRID.rotations} x {len(TEST_GRID.scales)} bins, the first state of each batch (a flat towel "
           "for --states analytic):")
     print("| px | fp32, whole canvases, s | as acting: " + path.name + ", cropped, s | speed-up |"

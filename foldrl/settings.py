@@ -163,6 +163,7 @@ class TrainConfig:
     augment_rotation_deg: float = 3.0  # random rotation of each sample, up to this (augmentation)
     augment_shift_m: float = 0.005  # random shift of each sample, up to this, in metres
     augment_mirror: bool = False  # also reflect half the samples left to right, fold angle phi -> pi - phi (not the paper's)
+    dilation: int = 1  # of the network's last encoder convolution (1: the paper's); d widens the receptive field by 16(d-1) px a side
     checkpoint_every: int = 500  # steps between checkpoints (a kill loses at most these)
     snapshots: tuple[int, ...] = ()  # steps whose policy is also kept, as <out>/snapshots/step_<k>.pt (learning curves)
     seed: int = 0  # network initialisation, sampling, relabelling and augmentation

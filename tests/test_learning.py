@@ -12,7 +12,7 @@ from foldrl.agent.models import FoldFCN
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ, observation_input
 from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift
-from foldrl.agent.training import TrainConfig, load_q, train
+from foldrl.agent.training import TrainConfig, average_policies, build_q, load_q, train
 from foldrl.config import parse_config
 from foldrl.data.collection import collect
 from foldrl.data.dataset import FoldDataset
@@ -125,8 +125,6 @@ def test_the_cql_term_is_logsumexp_over_the_taken_bins_fabric_minus_the_taken_va
     pixels and the taken pixel of Q(s, .) - Q(s, a_taken)), checked by a plain loop over the full maps
     (with 23 other bins: over every bin of the 8x3 grid);
     the TD part stays the paper's loss; a negative weight is refused."""
-    from foldrl.agent.training import build_q
-
     torch.manual_seed(5)
     q = build_q(method, TRAIN_GRID, 32, fast=False)
     loss = FoldDQNLoss(q, gamma=0.5, cql_weight=0.7, cql_temperature=temperature, cql_other_bins=others)
@@ -339,6 +337,39 @@ def test_a_checkpoint_of_another_network_layout_is_refused_by_name(dataset, tmp_
         train(TrainConfig(out=str(tmp_path / "old"), steps=6, **base))
 
 
+def test_a_dilated_network_is_recorded_loaded_as_trained_and_kept_apart(dataset, tmp_path):
+    """``--dilation=3`` trains a network whose weights have the paper's shapes, so the checkpoint
+    records the dilation: ``load_q`` builds the dilated net (its maps are the trained net's, not those
+    of the same weights undilated), the run resumes loss for loss, and a resume or an average with
+    another dilation is refused by value."""
+    base = dict(dataset=str(dataset.path), checkpoint_every=3, progress=False, early_stop_window=1000,
+                snapshots=(3, 6), compute="fp32")
+    train(TrainConfig(out=str(tmp_path / "straight"), steps=6, dilation=3, **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), steps=3, dilation=3, **base))
+    train(TrainConfig(out=str(tmp_path / "resumed"), steps=6, dilation=3, **base))
+    assert _losses(tmp_path / "resumed") == _losses(tmp_path / "straight")
+    plain = train(TrainConfig(out=str(tmp_path / "plain"), steps=6, **base))
+    assert plain.steps == 6 and _losses(tmp_path / "plain") != _losses(tmp_path / "straight")
+    path = tmp_path / "straight" / "checkpoint.pt"
+    assert load_checkpoint(path)["meta"]["network"] == {"dilation": 3}
+    q = load_q(path)
+    assert q.net.dilation == 3 and q.net.receptive_field == (82, 75)
+    td = dataset[torch.arange(4)]
+    x = observation_input(td["pixels"], td["next", "pixels"])
+    undilated = build_q("scaled", q.grid, q.geometry.resolution, fast=False)
+    undilated.load_state_dict(q.state_dict())
+    with torch.no_grad():
+        maps, valid = q.all_maps(x, td["fabric_mask"], crop=False)
+        other, _ = undilated.all_maps(x, td["fabric_mask"], crop=False)
+    assert not torch.allclose(maps[1][valid[1]], other[1][valid[1]])
+    with pytest.raises(ValueError, match=r"holds a network with dilation 3, not --dilation=1"):
+        train(TrainConfig(out=str(tmp_path / "straight"), steps=9, **base))
+    with pytest.raises(ValueError, match=r"its network \{'dilation': 1\} differs"):
+        average_policies([tmp_path / "straight" / "snapshots" / "step_3.pt", tmp_path / "plain" / "snapshots" / "step_6.pt"])
+    averaged = average_policies([tmp_path / "straight" / "snapshots" / f"step_{k}.pt" for k in (3, 6)])
+    assert averaged["meta"]["network"] == {"dilation": 3}
+
+
 def test_a_checkpoint_acts_on_the_compute_path_it_trained_with(dataset, tmp_path):
     """``load_q`` keeps the path recorded in the checkpoint (an evaluation gives the same table on a
     CPU whose ``auto`` would choose the other path); a named path overrides it."""
@@ -364,6 +395,9 @@ def test_training_refuses_bad_settings(dataset, tmp_path):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "c"), cql_weight=0.3, cql_temperature=-1.0, steps=1,
                           progress=False))
     assert not (tmp_path / "c").exists()
+    with pytest.raises(ValueError, match="dilation must be a whole number >= 1, got 0"):
+        train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "d"), dilation=0, steps=1, progress=False))
+    assert not (tmp_path / "d").exists()
     with pytest.raises(ValueError, match="coverage_power must be a finite number >= 0, got -0.5"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "w"), coverage_power=-0.5, steps=1, progress=False))
     assert not (tmp_path / "w").exists()

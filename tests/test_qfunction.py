@@ -22,7 +22,7 @@ def test_fcn_keeps_the_input_resolution(size):
     assert sum(p.numel() for p in net.parameters()) == (6 * 32 * 25 + 32) + 3 * (32 * 32 * 25 + 32) + 2 * (32 * 32 * 9 + 32) + (32 * 3 + 3)
 
 
-# An output pixel of the FCN reads input pixels up to 50 px away (FCNLayers.receptive_field, checked
+# An output pixel of the FCN reads input pixels up to 50 px away (FCNLayers().receptive_field, checked
 # below); comparisons keep this far from every edge, rounded up to the stride.
 _REACH = 56
 
@@ -260,12 +260,13 @@ def test_the_fcn_and_the_q_are_tensordict_modules():
 # ---- canvases cropped to the fabric's window (PixelQ(crop=True)) ----------------------------------
 
 
-def test_the_receptive_field_is_what_the_windows_assume():
-    """Heatmap pixel k reads input pixels k-50 .. k+43 at worst over the 8 stride phases: measured
-    structurally (positive weights, so no ReLU hides a dependence) and equal to the constant the
-    crop windows use."""
+@pytest.mark.parametrize("dilation,expected", [(1, (50, 43)), (3, (82, 75))])
+def test_the_receptive_field_is_what_the_windows_assume(dilation, expected):
+    """Heatmap pixel k reads input pixels k-50 .. k+43 at worst over the 8 stride phases (k-82 ..
+    k+75 with the last encoder convolution dilated 3 times): measured structurally (positive weights,
+    so no ReLU hides a dependence) and equal to what the crop windows use."""
     torch.manual_seed(0)
-    net = FCNLayers().double()
+    net = FCNLayers(dilation=dilation).double()
     with torch.no_grad():
         for p in net.parameters():
             p.abs_().add_(0.01)
@@ -275,7 +276,14 @@ def test_the_receptive_field_is_what_the_windows_assume():
         net(x)[0, 0, k, k].backward()
         read = (x.grad[0].abs().sum((0, 2)) > 0).nonzero().reshape(-1)
         before, after = max(before, k - int(read.min())), max(after, int(read.max()) - k)
-    assert (before, after) == FCNLayers.receptive_field
+    assert (before, after) == net.receptive_field == expected
+    assert FoldFCN(dilation=dilation).receptive_field == expected
+
+
+def test_a_dilation_that_is_not_a_whole_number_is_refused():
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match=f"dilation must be a whole number >= 1, got {bad!r}"):
+            FCNLayers(dilation=bad)
 
 
 def test_canvas_windows_hold_every_needed_pixel_with_its_context():
@@ -285,8 +293,8 @@ def test_canvas_windows_hold_every_needed_pixel_with_its_context():
     need[0, 60:70, 80:100] = True  # a pile in the middle
     need[1, 0:5, 170:184] = True  # at the canvas's corner: the window is cut by the edge
     need[2, 90, 91] = True  # one pixel (the loss's taken pick)
-    before, after = FCNLayers.receptive_field
-    windows = CanvasWindow.cover(need)
+    before, after = FCNLayers().receptive_field
+    windows = CanvasWindow.cover(need, (before, after))
     covered = sorted(int(i) for w in windows for i in w.items)
     assert covered == [0, 1, 2]  # canvas 3 needs nothing and gets no window
     for w in windows:
@@ -302,7 +310,7 @@ def test_canvas_windows_hold_every_needed_pixel_with_its_context():
             assert c0 + w.width == 184 or c0 + w.width > int(cols.max()) + after
     assert sum(w.height * w.width * len(w.items) for w in windows) < 3 * 184 * 184 / 2
     with pytest.raises(ValueError, match="multiple of 8"):
-        CanvasWindow.cover(torch.ones(1, 100, 100, dtype=torch.bool))
+        CanvasWindow.cover(torch.ones(1, 100, 100, dtype=torch.bool), (50, 43))
 
 
 def _physical_states(n: int = 10):
@@ -314,16 +322,22 @@ def _physical_states(n: int = 10):
     return FoldDataset.open(ROOT / "datasets" / "random_sapien_64px_300")[torch.arange(0, 30 * n, 30)]
 
 
-@pytest.mark.parametrize("scaled,grid", [(True, TRAIN_GRID), (True, TEST_GRID), (False, TRAIN_GRID)])
-def test_cropped_maps_equal_whole_maps_at_every_pick(scaled, grid):
+@pytest.mark.parametrize("scaled,grid,dilation", [(True, TRAIN_GRID, 1), (True, TEST_GRID, 1), (False, TRAIN_GRID, 1),
+                                                   (True, TRAIN_GRID, 3)])
+def test_cropped_maps_equal_whole_maps_at_every_pick(scaled, grid, dilation):
     """On real physical states the cropped Q-maps equal the whole ones at every valid pick (to fp32
-    rounding), the greedy choices are the same, and the crop leaves part of the maps uncomputed."""
+    rounding), the greedy choices are the same, and the crop leaves part of the maps uncomputed:
+    with the paper's network and with a dilated one, whose windows are wider."""
     torch.manual_seed(2)
     td = _physical_states()
-    net = FoldFCN(out_channels=1 if scaled else len(grid.scales)).eval()
-    q = PixelQ(net, grid, 64, scaled=scaled)
-    assert q.crop
+    net = FoldFCN(out_channels=1 if scaled else len(grid.scales), dilation=dilation).eval()
     x, mask = observation_input(td["pixels"], td["next", "pixels"]), td["fabric_mask"]
+    res = 64 * dilation  # the dilated net's windows span a whole 64 px canvas: the states twice as large
+    if dilation > 1:
+        x = x.repeat_interleave(dilation, -1).repeat_interleave(dilation, -2)
+        mask = mask.repeat_interleave(dilation, -1).repeat_interleave(dilation, -2)
+    q = PixelQ(net, grid, res, scaled=scaled)
+    assert q.crop
     with torch.no_grad():
         whole, valid = q.all_maps(x, mask, crop=False)
         cropped, valid_c = q.all_maps(x, mask)

@@ -11,10 +11,13 @@ bottom and right (edge pixels repeated) to the next multiple of 8 and the heatma
 resizing them instead would stretch each map against the image by up to 8/S, a position-dependent
 offset that convolutions cannot learn. :class:`~foldrl.agent.action_grid.GridGeometry` makes every canvas
 a multiple of 8, so no padding happens there.
-Heatmap pixel k reads input pixels k-50 .. k+43 (:attr:`FCNLayers.receptive_field`, the worst case
+Heatmap pixel k reads input pixels k-50 .. k+43 (``FCNLayers.receptive_field``, the worst case
 over the stride-8 phases): a window of the input whose origin lies on the stride-8 lattice gives
 the same heatmap at every pixel that far from the window's cut edges, which is what lets
 :class:`~foldrl.agent.qfunction.PixelQ` run the network on the fabric's part of a canvas only.
+``dilation`` d > 1 dilates the last encoder convolution (on the stride-8 features) and widens that
+reach by 16(d-1) px on each side with the same weights: at a finer camera resolution the unit fold
+spans more pixels, and a pick pixel then still sees where its fold puts the cloth.
 ``out_channels`` is 1 for the scaled method and the number of distances for the no-scale ablation.
 Under bf16 autocast the last upsampling and the head run in fp32, so the heatmaps do not tie.
 
@@ -31,26 +34,34 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["FoldFCN", "FCNLayers"]
+__all__ = ["FoldFCN", "FCNLayers", "check_dilation"]
+
+
+def check_dilation(dilation) -> None:
+    """Refuse a dilation of the last encoder convolution that is not a whole number >= 1."""
+    if isinstance(dilation, bool) or not isinstance(dilation, int) or dilation < 1:
+        raise ValueError(f"dilation must be a whole number >= 1, got {dilation!r}")
 
 
 class FCNLayers(nn.Module):
     """The convolutions on tensors: ``[B, in_channels, H, W]`` -> ``[B, out_channels, H, W]``."""
 
-    receptive_field = (50, 43)  # input pixels before / after heatmap pixel k that it reads (tests measure it)
     stride = 8
 
-    def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
+    def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32, dilation: int = 1) -> None:
         super().__init__()
         if in_channels < 1 or out_channels < 1 or width < 1:
             raise ValueError(f"channels must be >= 1, got in={in_channels}, out={out_channels}, width={width}")
-        self.in_channels, self.out_channels = in_channels, out_channels
+        check_dilation(dilation)
+        self.in_channels, self.out_channels, self.dilation = in_channels, out_channels, dilation
+        # input pixels before / after heatmap pixel k that it reads (tests measure it)
+        self.receptive_field = (50 + 16 * (dilation - 1), 43 + 16 * (dilation - 1))
         self.encoder = nn.ModuleList(
             [
                 nn.Conv2d(in_channels, width, 5, stride=2, padding=2),
                 nn.Conv2d(width, width, 5, stride=2, padding=2),
                 nn.Conv2d(width, width, 5, stride=2, padding=2),
-                nn.Conv2d(width, width, 5, stride=1, padding=2),
+                nn.Conv2d(width, width, 5, stride=1, padding=2 * dilation, dilation=dilation),
             ]
         )
         self.decoder = nn.ModuleList([nn.Conv2d(width, width, 3, padding=1), nn.Conv2d(width, width, 3, padding=1)])
@@ -81,8 +92,16 @@ class FCNLayers(nn.Module):
 class FoldFCN(TensorDictModule):
     """The paper's FCN as a TensorDict module: ``q_input`` -> ``q_heatmaps``."""
 
-    def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32) -> None:
-        super().__init__(FCNLayers(in_channels, out_channels, width), in_keys=["q_input"], out_keys=["q_heatmaps"])
+    def __init__(self, in_channels: int = 6, out_channels: int = 1, width: int = 32, dilation: int = 1) -> None:
+        super().__init__(FCNLayers(in_channels, out_channels, width, dilation), in_keys=["q_input"], out_keys=["q_heatmaps"])
+
+    @property
+    def dilation(self) -> int:
+        return self.module.dilation
+
+    @property
+    def receptive_field(self) -> tuple[int, int]:
+        return self.module.receptive_field
 
     @property
     def in_channels(self) -> int:

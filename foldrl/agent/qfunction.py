@@ -59,8 +59,8 @@ class CanvasWindow:
     width: int
 
     @classmethod
-    def cover(cls, valid: torch.Tensor, margin: tuple[int, int] = FCNLayers.receptive_field,
-              stride: int = FCNLayers.stride, quantum: int = 32) -> list["CanvasWindow"]:
+    def cover(cls, valid: torch.Tensor, margin: tuple[int, int], stride: int = FCNLayers.stride,
+              quantum: int = 32) -> list["CanvasWindow"]:
         """Windows over canvases ``valid [N, S, S]`` (S a multiple of ``stride``) that hold each canvas's
         True pixels with ``margin`` (before, after) pixels of context wherever the window is not cut by
         the canvas's edge. Sizes are rounded up to multiples of ``quantum`` so that canvases of similar
@@ -235,7 +235,7 @@ class PixelQ(TensorDictModuleBase):
         pixels (NaN elsewhere; each canvas without a needed pixel is all NaN)."""
         if need is None or not self.crop:
             return self._run(self.geometry.warp(x, rot, canvas))
-        windows = CanvasWindow.cover(need)
+        windows = CanvasWindow.cover(need, self.net.receptive_field)
         size = need.shape[-1]
         if len(windows) == 1 and len(windows[0].items) == len(need) and windows[0].height == windows[0].width == size:
             return self._run(self.geometry.warp(x, rot, canvas))  # every canvas needs all of itself

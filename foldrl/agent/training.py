@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from foldrl.agent.action_grid import ActionGrid
 from foldrl.agent.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, check_device, choose_compute
-from foldrl.agent.models import FoldFCN
+from foldrl.agent.models import FoldFCN, check_dilation
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ
 from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift
@@ -59,11 +59,19 @@ class TrainResult:
     seconds: float
 
 
-def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True) -> PixelQ:
+def build_q(method: str, grid: ActionGrid, resolution: int, fast: bool = True, dilation: int = 1) -> PixelQ:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     scaled = method == "scaled"
-    return PixelQ(FoldFCN(out_channels=1 if scaled else len(grid.scales)), grid, resolution, scaled=scaled, fast=fast)
+    net = FoldFCN(out_channels=1 if scaled else len(grid.scales), dilation=dilation)
+    return PixelQ(net, grid, resolution, scaled=scaled, fast=fast)
+
+
+def _network(meta: dict) -> dict:
+    """The network's shape beyond method and grid, as a checkpoint records it: a dilation changes no
+    weight's shape, so it must be read from here, never guessed from the weights (checkpoints
+    written before it existed hold the paper's network)."""
+    return {"dilation": 1, **meta.get("network", {})}
 
 
 ACT_COMPUTE_CHOICES = ("checkpoint", *COMPUTE_CHOICES)
@@ -81,16 +89,16 @@ def load_q(checkpoint: str | Path, compute: str = "checkpoint", device: str = "c
     if compute == "checkpoint":
         compute = meta.get("compute") if meta.get("compute") in COMPUTE_CHOICES else "fp32"
     fast = choose_compute(compute, dev).fast
-    q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast)
+    q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast, **_network(meta))
     _load_parameters(q, state["q"], checkpoint)
     return q.to(dev)
 
 
 def _training_run(meta: dict) -> dict:
     """What policies must share for their weights to be averaged: the network's shape and meaning
-    (method, grid, resolution) and the training run they come from (its data and its seed)."""
+    (method, grid, resolution, network) and the training run they come from (its data and its seed)."""
     return {**{key: meta.get(key) for key in ("method", "grid", "resolution", "dataset")},
-            "seed": meta.get("config", {}).get("seed")}
+            "network": _network(meta), "seed": meta.get("config", {}).get("seed")}
 
 
 def average_policies(paths: list[str | Path]) -> dict:
@@ -111,7 +119,7 @@ def average_policies(paths: list[str | Path]) -> dict:
             if value != run[key]:
                 raise ValueError(f"{path}: its {key} {value!r} differs from {paths[0]}'s {run[key]!r}; "
                                  "average the snapshots of one training run")
-    q = build_q(first["method"], ActionGrid(**first["grid"]), first["resolution"], fast=False)
+    q = build_q(first["method"], ActionGrid(**first["grid"]), first["resolution"], fast=False, **_network(first))
     averaged = AveragedModel(q, use_buffers=True)
     for path, state in zip(paths, states):
         _load_parameters(q, state["q"], path)
@@ -143,6 +151,7 @@ def check_train_config(cfg: TrainConfig) -> None:
     if not cfg.cql_weight >= 0 or not cfg.cql_temperature > 0:
         raise ValueError(f"cql_weight must be >= 0 and cql_temperature > 0, got {cfg.cql_weight!r} and {cfg.cql_temperature!r}")
     check_coverage_power(cfg.coverage_power)
+    check_dilation(cfg.dilation)
     if cfg.damaged not in DAMAGED_CHOICES:
         raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {cfg.damaged!r}")
     if cfg.compute not in COMPUTE_CHOICES:
@@ -186,7 +195,8 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     else:
         compute = choose_compute(cfg.compute, device)
     torch.manual_seed(cfg.seed)
-    q = build_q(cfg.method, grid, resolution, fast=compute.fast).to(device)
+    network = {"dilation": cfg.dilation}
+    q = build_q(cfg.method, grid, resolution, fast=compute.fast, **network).to(device)
     loss_module = FoldDQNLoss(q, gamma=cfg.gamma, cql_weight=cfg.cql_weight, cql_temperature=cfg.cql_temperature,
                               cql_other_bins=cfg.cql_other_bins)
     updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
@@ -199,14 +209,17 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     if mirror is not None:
         buffer.append_transform(mirror)
     buffer.append_transform(augment)
-    meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "dataset": str(cfg.dataset),
-            "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name, "device": str(device)}
+    meta = {"method": cfg.method, "grid": grid.as_dict(), "resolution": resolution, "network": network,
+            "dataset": str(cfg.dataset), "dataset_settings": settings, "config": config_to_dict(cfg), "compute": compute.name, "device": str(device)}
 
     step, recent, stopped_early, paper_stop_step = 0, deque(maxlen=cfg.early_stop_window), False, None
     if resumed is not None:
         state = resumed
         if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
             raise ValueError(f"{ckpt_path} belongs to another method or dataset; use another --out")
+        if _network(state["meta"]) != network:
+            raise ValueError(f"{ckpt_path} holds a network with dilation {_network(state['meta'])['dilation']}, "
+                             f"not --dilation={cfg.dilation}; use another --out")
         _load_parameters(loss_module, state["loss_module"], ckpt_path)
         optimiser.load_state_dict(state["optimiser"])
         updater.counter = state["updater_counter"]
