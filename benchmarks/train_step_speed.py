@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from envs import ResetMode, make_env
 from foldrl.agent.action_grid import TEST_GRID, TRAIN_GRID
 from foldrl.agent.compute import check_device, choose_compute
-from foldrl.agent.models import FoldFCN
+from foldrl.agent.models import FoldFCN, check_dilation
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.policies import GreedyFoldPolicy, RandomFoldPolicy
 from foldrl.agent.qfunction import PixelQ
@@ -174,8 +174,10 @@ def main() -> None:
     parser.add_argument("--dilation", type=int, default=1,
                         help="also time the step as trained with the network's last encoder convolution dilated this much")
     args = parser.parse_args()
-    if args.dilation < 1:
-        parser.error(f"--dilation must be >= 1, got {args.dilation}")
+    try:
+        check_dilation(args.dilation)
+    except ValueError as err:
+        parser.error(str(err))
     if args.device:
         try:
             check_device(args.device)

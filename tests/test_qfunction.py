@@ -332,7 +332,7 @@ def test_cropped_maps_equal_whole_maps_at_every_pick(scaled, grid, dilation):
     td = _physical_states()
     net = FoldFCN(out_channels=1 if scaled else len(grid.scales), dilation=dilation).eval()
     x, mask = observation_input(td["pixels"], td["next", "pixels"]), td["fabric_mask"]
-    res = 64 * dilation  # the dilated net's windows span a whole 64 px canvas: the states twice as large
+    res = 64 * dilation  # the dilated net's windows span a whole 64 px canvas: the states upsampled `dilation` times
     if dilation > 1:
         x = x.repeat_interleave(dilation, -1).repeat_interleave(dilation, -2)
         mask = mask.repeat_interleave(dilation, -1).repeat_interleave(dilation, -2)

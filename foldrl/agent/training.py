@@ -217,8 +217,8 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         state = resumed
         if state["meta"]["method"] != cfg.method or state["meta"]["dataset_settings"] != settings:
             raise ValueError(f"{ckpt_path} belongs to another method or dataset; use another --out")
-        if _network(state["meta"]) != network:
-            raise ValueError(f"{ckpt_path} holds a network with dilation {_network(state['meta'])['dilation']}, "
+        if (held := _network(state["meta"])) != network:
+            raise ValueError(f"{ckpt_path} holds a network with dilation {held['dilation']}, "
                              f"not --dilation={cfg.dilation}; use another --out")
         _load_parameters(loss_module, state["loss_module"], ckpt_path)
         optimiser.load_state_dict(state["optimiser"])
