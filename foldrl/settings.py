@@ -153,6 +153,7 @@ class TrainConfig:
     lr: float = 1e-4  # Adam learning rate (the paper: 1e-4)
     gamma: float = 0.5  # discount (the paper: 0.5)
     her_ratio: float = 0.5  # share of samples whose goal is their next observation (else a random dataset observation)
+    her_future: float = 0.0  # share whose goal is an observation 2+ folds later in the same episode (HER's "future"; not the paper's)
     target_update: int = 200  # steps between copies of the online net into the target net
     cql_weight: float = 0.0  # weight of the discrete CQL term on goal-reaching samples (0: the paper's plain DQN)
     cql_temperature: float = 1.0  # of the CQL term's logsumexp (1: TorchRL's DiscreteCQLLoss; small: near a max)

@@ -1,5 +1,6 @@
 import csv
 import os
+import shutil
 
 import pytest
 import torch
@@ -46,6 +47,74 @@ def test_hindsight_goals_follow_the_paper_rule(dataset):
     observations = dataset.storage[torch.arange(len(dataset.storage))]["pixels"].flatten(1)
     for goal in batch["goal_pixels"][~chose_next][:200].flatten(1):
         assert (observations == goal).all(dim=1).any()
+
+
+def test_later_folds_follow_each_episode_to_its_reset_a_skipped_fold_or_a_join(dataset, tmp_path):
+    records = dataset.storage[: len(dataset)]
+    later, folds = dataset.later_folds(), records["fold_count"].reshape(-1)
+    assert later.max() == 4 and (later == 0).sum() >= len(dataset) // 5  # soft resets every 5 folds
+    for t in range(len(dataset) - 1):
+        continues = bool((records["pixels"][t + 1] == records["next", "pixels"][t]).all()) and folds[t + 1] == folds[t] + 1
+        assert later[t] == (later[t + 1] + 1 if continues else 0)
+    assert later[-1] == 0
+    # a fold left out of training ends its episode: its next observation is not one to aim at
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset.path, copy)
+    victim = int((later == 4).nonzero()[0]) + 2  # the third fold of an episode of five
+    per = records["action"][0].numel() * records["action"].element_size()
+    with open(copy / "storage" / "action.memmap", "r+b") as f:
+        f.seek(victim * per)
+        f.write(os.urandom(per))
+    damaged = FoldDataset.open(copy, damaged="skip").later_folds()
+    assert damaged[victim - 1] == 0 and damaged[victim] == later[victim] and damaged[victim - 2] == 1
+    assert torch.equal(damaged[victim + 1 :], later[victim + 1 :])
+    # two datasets read as one: records carry their positions in the union, and no episode crosses the join
+    shutil.rmtree(copy)
+    shutil.copytree(dataset.path, copy)
+    union = FoldDataset.open_many(f"{dataset.path},{copy}")
+    assert torch.equal(union.storage[: len(union)]["index"].reshape(-1), torch.arange(2 * len(dataset)))
+    assert torch.equal(union.later_folds(), torch.cat([later, later]))
+
+
+def test_future_goals_are_observations_reached_later_in_the_episode(dataset):
+    later = dataset.later_folds()
+    rb = dataset.sampler_buffer(3000)
+    rb.append_transform(HindsightGoals(dataset.storage, ratio=0.25, future=0.5, later=later, seed=0))
+    batch = rb.sample()
+    chose_next, chose_future = batch["her_next_goal"].reshape(-1), batch["her_future_goal"].reshape(-1)
+    usable = dataset.usable()
+    where = usable[batch["index"]]  # the buffer's positions -> the dataset's
+    share_later = (later[usable] > 0).float().mean().item()
+    assert abs(chose_next.float().mean().item() - 0.25) < 0.03
+    assert abs(chose_future.float().mean().item() - 0.5 * share_later) < 0.04
+    assert not (chose_next & chose_future).any()
+    reached = dataset.storage[: len(dataset)]["next", "pixels"].flatten(1)
+    ahead = []
+    for goal, t in zip(batch["goal_pixels"][chose_future][:300].flatten(1), where[chose_future][:300].tolist()):
+        hits = [k for k in (reached == goal).all(dim=1).nonzero().reshape(-1).tolist() if t < k <= t + later[t]]
+        assert hits, f"the future goal of transition {t} is no later observation of its episode"
+        ahead.append(hits[0] - t)
+    assert set(ahead) == {1, 2, 3, 4}  # two to five folds on from the observation
+    reward = batch["next", "reward"].reshape(-1)
+    is_next = (batch["goal_pixels"] == batch["next", "pixels"]).flatten(1).all(1)
+    assert torch.equal(reward == 1, is_next) and torch.equal(batch["next", "terminated"].reshape(-1), is_next)
+    assert (reward[chose_next] == 1).all() and (reward[chose_future] == 0).float().mean() > 0.9  # unless a fold changed nothing
+    # the rest keep random goals: without future goals the same seed draws the paper's batch
+    plain = HindsightGoals(dataset.storage, ratio=0.25, seed=0)
+    picked = dataset.storage[usable[:50]]
+    with_future = HindsightGoals(dataset.storage, ratio=0.25, future=0.5, later=later, seed=0)(picked.clone())
+    paper = plain(picked.clone())
+    other = with_future["her_future_goal"].reshape(-1)
+    assert other.any() and torch.equal(with_future["goal_pixels"][~other], paper["goal_pixels"][~other])
+
+
+def test_future_goals_on_one_fold_episodes_are_refused_before_any_output(tmp_path):
+    data = tmp_path / "single"
+    collect(parse_config(CollectConfig(), ["--preset=cpu", "--env.resolution=32", f"--out={data}", "--size=6",
+                                           "--soft_reset_every=1", "--progress=false", "--sheet_transitions=0"], COLLECT_PRESETS))
+    with pytest.raises(ValueError, match=f"--her_future=0.25 needs episodes of two or more folds; every episode of {data}"):
+        train(TrainConfig(dataset=str(data), out=str(tmp_path / "t"), her_future=0.25, steps=1, progress=False))
+    assert not (tmp_path / "t").exists()
 
 
 def _expected_next_value(online: PixelQ, target: PixelQ, next_td) -> torch.Tensor:
@@ -280,8 +349,9 @@ def test_training_on_two_datasets_draws_from_both_and_resumes_exactly(dataset, t
 
 
 @pytest.mark.parametrize("option, default", [({"coverage_power": 1.0}, {"coverage_power": 0.0}),
-                                             ({"augment_mirror": True}, {"augment_mirror": False})])
-def test_weighted_or_mirrored_training_resumes_exactly_and_differs_from_the_default(dataset, tmp_path, option, default):
+                                             ({"augment_mirror": True}, {"augment_mirror": False}),
+                                             ({"her_future": 0.5}, {"her_future": 0.0})])
+def test_weighted_mirrored_or_future_goal_training_resumes_exactly_and_differs_from_the_default(dataset, tmp_path, option, default):
     base = dict(dataset=str(dataset.path), checkpoint_every=3, progress=False, early_stop_window=1000, **option)
     train(TrainConfig(out=str(tmp_path / "straight"), steps=8, **base))
     train(TrainConfig(out=str(tmp_path / "resumed"), steps=4, **base))
@@ -398,6 +468,10 @@ def test_training_refuses_bad_settings(dataset, tmp_path):
     with pytest.raises(ValueError, match="dilation must be a whole number >= 1, got 0"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "d"), dilation=0, steps=1, progress=False))
     assert not (tmp_path / "d").exists()
+    with pytest.raises(ValueError, match="her_ratio and her_future must be shares in .* summing to at most 1, got 0.7 and 0.5"):
+        train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "h"), her_ratio=0.7, her_future=0.5, steps=1,
+                          progress=False))
+    assert not (tmp_path / "h").exists()
     with pytest.raises(ValueError, match="coverage_power must be a finite number >= 0, got -0.5"):
         train(TrainConfig(dataset=str(dataset.path), out=str(tmp_path / "w"), coverage_power=-0.5, steps=1, progress=False))
     assert not (tmp_path / "w").exists()

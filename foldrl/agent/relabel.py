@@ -4,7 +4,12 @@
 probability ``ratio`` (0.5) the goal is the achieved next observation, otherwise the observation of
 a uniformly random dataset transition; the reward is 1 iff the goal *is* the next observation
 (pixel-identical, so a random draw that happens to equal it counts too), and such transitions are
-terminal.
+terminal. With ``future`` > 0 (an extension, 0 by default) that share of the samples takes instead
+an observation reached later in the same episode, two to all remaining folds on (HER's "future"
+strategy, Andrychowicz et al., 2017): a goal that the recorded folds reach in two or more steps,
+so its value is learnt by bootstrapping along the episode, where a random dataset observation
+almost never lies within reach. The last fold of an episode has no later observation and keeps its
+random goal, so the share of reached goals stays ``ratio``.
 
 Why not ``torchrl.data.HERReplayBuffer``: its relabelled share is a fixed count (the first
 ``int(n * her_ratio)`` of each batch) rather than a per-sample coin, it needs the un-relabelled goal
@@ -30,32 +35,58 @@ from tensordict import TensorDictBase
 from torch.nn import functional as F
 from torchrl.envs.transforms import Transform
 
-__all__ = ["HindsightGoals", "RandomMirror", "RandomRigidShift"]
+__all__ = ["HindsightGoals", "RandomMirror", "RandomRigidShift", "check_hindsight"]
+
+
+def check_hindsight(ratio, future) -> None:
+    """Refuse hindsight shares that are not probabilities summing to at most 1 (the rest: random goals)."""
+    if not (0.0 <= ratio <= 1.0 and 0.0 <= future <= 1.0 and ratio + future <= 1.0):
+        raise ValueError(f"her_ratio and her_future must be shares in [0, 1] summing to at most 1, "
+                         f"got {ratio!r} and {future!r}")
 
 
 class HindsightGoals(Transform):
-    def __init__(self, storage, ratio: float = 0.5, seed: int | None = None) -> None:
+    """Relabels sampled transitions' goals (above). For ``future`` > 0 it needs, per transition of
+    ``storage``, how many folds after it continue its episode (``later``:
+    :meth:`~foldrl.data.dataset.FoldDataset.later_folds`), and finds a sample's transition by the
+    ``index`` field that every dataset record carries (its position in ``storage``)."""
+
+    def __init__(self, storage, ratio: float = 0.5, seed: int | None = None, future: float = 0.0,
+                 later: torch.Tensor | None = None) -> None:
         super().__init__(in_keys=[], out_keys=[])
-        if not 0.0 <= ratio <= 1.0:
-            raise ValueError(f"ratio must be in [0, 1], got {ratio!r}")
+        check_hindsight(ratio, future)
+        if future > 0 and (later is None or len(later) != len(storage)):
+            raise ValueError("future goals need the later folds of every transition of the storage")
         self.storage = storage
-        self.ratio = float(ratio)
+        self.ratio, self.future = float(ratio), float(future)
+        self.later = later
         self.generator = torch.Generator()
         self.generator.manual_seed(torch.seed() if seed is None else int(seed))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = tensordict.batch_size[0]
         next_pixels = tensordict["next", "pixels"]
-        use_next = torch.rand(n, generator=self.generator) < self.ratio
+        coin = torch.rand(n, generator=self.generator)
+        use_next = coin < self.ratio
         idx = torch.randint(len(self.storage), (n,), generator=self.generator)
         random_obs = self.storage[idx]["pixels"]
         goal = torch.where(use_next[:, None, None, None], next_pixels, random_obs)
+        use_future = torch.zeros(n, dtype=torch.bool)  # the samples given a later observation
+        if self.future > 0:  # no extra draws otherwise: runs without future goals stay as they were
+            use_future = (coin >= self.ratio) & (coin < self.ratio + self.future)
+            where = tensordict["index"].reshape(-1)
+            later = self.later[where]
+            ahead = (torch.rand(n, generator=self.generator) * later).long() + 1  # 1 .. later, uniformly
+            use_future &= later > 0
+            if use_future.any():
+                goal[use_future] = self.storage[where[use_future] + ahead[use_future]]["next", "pixels"]
         reached = (goal == next_pixels).flatten(1).all(dim=1)
         tensordict.set("goal_pixels", goal)
         tensordict.set(("next", "goal_pixels"), goal)
         tensordict.set(("next", "reward"), reached.float()[:, None])
         tensordict.set(("next", "terminated"), reached[:, None])
         tensordict.set("her_next_goal", use_next[:, None])
+        tensordict.set("her_future_goal", use_future[:, None])
         return tensordict
 
     _call = forward

@@ -36,7 +36,7 @@ from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, check_device, cho
 from foldrl.agent.models import FoldFCN, check_dilation
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ
-from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift
+from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift, check_hindsight
 from foldrl.config import check_output_folder, config_to_dict
 from foldrl.data.dataset import DAMAGED_CHOICES, FoldDataset, check_coverage_power
 from foldrl.evaluation.reporting import plot_loss_curve
@@ -151,6 +151,7 @@ def check_train_config(cfg: TrainConfig) -> None:
     if not cfg.cql_weight >= 0 or not cfg.cql_temperature > 0:
         raise ValueError(f"cql_weight must be >= 0 and cql_temperature > 0, got {cfg.cql_weight!r} and {cfg.cql_temperature!r}")
     check_coverage_power(cfg.coverage_power)
+    check_hindsight(cfg.her_ratio, cfg.her_future)
     check_dilation(cfg.dilation)
     if cfg.damaged not in DAMAGED_CHOICES:
         raise ValueError(f"damaged must be one of {DAMAGED_CHOICES}, got {cfg.damaged!r}")
@@ -182,6 +183,10 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
     if not 0 <= cfg.cql_other_bins < grid.rotations * len(grid.scales):
         raise ValueError(f"cql_other_bins must be in [0, {grid.rotations * len(grid.scales) - 1}] for the dataset's "
                          f"{grid.rotations}x{len(grid.scales)} grid, got {cfg.cql_other_bins!r}")
+    later = dataset.later_folds() if cfg.her_future > 0 else None
+    if later is not None and not later.any():
+        raise ValueError(f"--her_future={cfg.her_future} needs episodes of two or more folds; every episode of "
+                         f"{cfg.dataset} ends after one")
     resolution = int(settings["env"]["resolution"])
     pixel_size = float(settings["env"]["workspace_size"]) / resolution
     out = Path(cfg.out)
@@ -201,7 +206,7 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
                               cql_other_bins=cfg.cql_other_bins)
     updater = HardUpdate(loss_module, value_network_update_interval=cfg.target_update)
     optimiser = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
-    her = HindsightGoals(dataset.storage, ratio=cfg.her_ratio, seed=cfg.seed + 1)
+    her = HindsightGoals(dataset.storage, ratio=cfg.her_ratio, seed=cfg.seed + 1, future=cfg.her_future, later=later)
     augment = RandomRigidShift(cfg.augment_rotation_deg, cfg.augment_shift_m / pixel_size, seed=cfg.seed + 2)
     sampling = torch.Generator().manual_seed(cfg.seed + 3)
     buffer = dataset.sampler_buffer(cfg.batch_size, coverage_power=cfg.coverage_power, generator=sampling)

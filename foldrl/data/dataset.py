@@ -13,6 +13,7 @@ One record per transition (keys):
     fold_count int64[1]                                  folds since the last reset
     next/pixels, next/fabric_mask, next/fold_status      observation after the fold, FoldStatus
     checksum int64[1]                                    BLAKE2b (8 bytes) of the fields above
+    index int64                                          the transition's position (TorchRL's buffer writes it)
 
 Integrity: training and evaluation open a dataset read-only (copy-on-write memory maps: nothing
 they do reaches the files). Every open checks each data file's size against the storage's own
@@ -343,6 +344,7 @@ class FoldDataset:
         if empty:
             raise ValueError(f"the dataset at {empty[0]} holds no transitions")
         data = torch.cat([d.storage[: len(d)] for d in datasets])
+        data["index"] = torch.arange(len(data))  # each record's position in the union (in memory; the files keep theirs)
         settings = {**first.metadata["settings"], "size": len(data),
                     "seed": [d.metadata["settings"]["seed"] for d in datasets], "parts": paths}
         counters = sum((Counter(d.metadata.get("counters", {})) for d in datasets), Counter())
@@ -443,6 +445,28 @@ class FoldDataset:
             bad |= statuses == int(status)
         bad[self.skipped] = True
         return torch.nonzero(~bad).reshape(-1)
+
+    def later_folds(self) -> torch.Tensor:
+        """Per transition, how many of the transitions after it continue its episode: each starts from
+        the observation the one before it reached (pixel-identical, one more fold since the reset)
+        and is a usable fold, so its next observation is one the recorded folds reach. A soft reset,
+        a flagged fold and the end of one of several datasets read as one end an episode."""
+        n = len(self)
+        if n < 2:
+            return torch.zeros(n, dtype=torch.int64)
+        records = self.storage[:n]
+        if not torch.equal(records["index"].reshape(-1), torch.arange(n)):
+            raise ValueError(f"the records of {self.path} do not carry their positions in their index field")
+        ok = torch.zeros(n, dtype=torch.bool)
+        ok[self.usable()] = True
+        folds = records["fold_count"].reshape(-1)
+        continues = ((records["pixels"][1:] == records["next", "pixels"][:-1]).flatten(1).all(1)
+                     & (folds[1:] == folds[:-1] + 1) & ok[1:])
+        later = torch.zeros(n, dtype=torch.int64)
+        for t in range(n - 2, -1, -1):
+            if continues[t]:
+                later[t] = later[t + 1] + 1
+        return later
 
     def coverage(self) -> torch.Tensor:
         """Per transition, the share of the flat towel's area that its observation shows: fabric
