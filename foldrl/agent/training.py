@@ -184,7 +184,7 @@ def train(cfg: TrainConfig, logger=None) -> TrainResult:
         raise ValueError(f"cql_other_bins must be in [0, {grid.rotations * len(grid.scales) - 1}] for the dataset's "
                          f"{grid.rotations}x{len(grid.scales)} grid, got {cfg.cql_other_bins!r}")
     later = dataset.later_folds() if cfg.her_future > 0 else None
-    if later is not None and not later.any():
+    if later is not None and not later[dataset.usable()].any():  # only usable transitions are sampled
         raise ValueError(f"--her_future={cfg.her_future} needs episodes of two or more folds; every episode of "
                          f"{cfg.dataset} ends after one")
     resolution = int(settings["env"]["resolution"])
