@@ -233,8 +233,8 @@ class CurveConfig:
 
 @dataclass
 class EvaluateConfig:
-    checkpoint: str = ""  # the trained net to evaluate (a checkpoint.pt or a snapshot)
-    ablation_checkpoint: str = ""  # a second net evaluated beside it on its own training grid (e.g. the no-scale one)
+    checkpoint: tuple[str, ...] = ()  # the trained net to evaluate (a checkpoint.pt or a snapshot); several: the mean of their Q-maps
+    ablation_checkpoint: tuple[str, ...] = ()  # a second net (or several, averaged alike) beside it on its own training grid (e.g. the no-scale one)
     env: EnvConfig = field(default_factory=lambda: EnvConfig(resolution=0))  # resolution 0: the checkpoint's
     grid: NetGridConfig = field(default_factory=NetGridConfig)  # the bins the checkpoint's net acts on (default: its training grid)
     centre_bias: float = CENTRE_BIAS  # direction bias of the random baseline (as in collection)

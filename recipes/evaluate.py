@@ -6,11 +6,15 @@
     python recipes/evaluate.py --checkpoint=pretrained/sapien_64px/scaled_cql/snapshots/step_2000.pt \\
         --ablation_checkpoint=pretrained/sapien_64px/noscale_cql/snapshots/step_2000.pt --env.backend=sapien \\
         --eval.goals=paper --test_goals=edge_22deg,edge_19cm --eval.max_folds=4
+    # an output ensemble: runs of one recipe with other training seeds, acting on the mean of their Q-maps
+    python recipes/evaluate.py --checkpoint=runA/averaged_1000_2000.pt,runB/averaged_1000_2000.pt ...
 
 The checkpoint's net acts on ``--grid`` (each unset setting: the net's training grid's) on ``--eval.goals``
-(``paper``: the paper's six), beside the baselines. ``--ablation_checkpoint`` adds a second net (e.g.
-the no-scale ablation) on its own training grid. ``--test_goals`` are goals that need bins absent
-from training: the scaled net is evaluated there on ``--grid`` and on the 16 x 5 test-time grid.
+(``paper``: the paper's six), beside the baselines. Several checkpoints (comma-separated) act as one
+net on the mean of their Q-maps (``foldrl.agent.training.load_mean_q``). ``--ablation_checkpoint``
+adds a second net (e.g. the no-scale ablation; several alike) on its own training grid.
+``--test_goals`` are goals that need bins absent from training: the scaled net is evaluated there
+on ``--grid`` and on the 16 x 5 test-time grid.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from foldrl.agent.action_grid import TEST_GRID
-from foldrl.agent.training import load_q
+from foldrl.agent.training import load_mean_q
 from foldrl.cli import run_recipe
 from foldrl.config import ConfigError, check_output_folder, parse_config
 from foldrl.evaluation.comparison import (
@@ -33,7 +37,8 @@ from foldrl.settings import EvalConfig, EvaluateConfig
 
 
 def _name(q, grid) -> str:
-    return f"{'scaled' if q.scaled else 'noscale'} {grid.rotations}x{len(grid.scales)}"
+    return (f"{'scaled' if q.scaled else 'noscale'} {grid.rotations}x{len(grid.scales)}"
+            + (f" (mean of {q.net.size})" if q.net.size > 1 else ""))
 
 
 def main(argv=None) -> int:
@@ -44,16 +49,16 @@ def main(argv=None) -> int:
         check_eval(cfg.eval, cfg.env)
         check_output_folder(cfg.out)
         check_eval(EvalConfig(goals=cfg.test_goals))
-        q = load_q(cfg.checkpoint, cfg.compute, cfg.device)
+        q = load_mean_q(list(cfg.checkpoint), cfg.compute, cfg.device)
         grid = cfg.grid.make_for(q.grid)
         q = q.with_grid(grid)
         nets = [(_name(q, grid), q)]
         if cfg.ablation_checkpoint:
-            other = load_q(cfg.ablation_checkpoint, cfg.compute, cfg.device)
+            other = load_mean_q(list(cfg.ablation_checkpoint), cfg.compute, cfg.device)
             nets.append((_name(other, other.grid), other))
         if cfg.env.resolution == 0:
             cfg.env.resolution = q.geometry.resolution
-        for path, net in zip([cfg.checkpoint, cfg.ablation_checkpoint], [n for _, n in nets]):
+        for path, net in zip([",".join(cfg.checkpoint), ",".join(cfg.ablation_checkpoint)], [n for _, n in nets]):
             if net.geometry.resolution != cfg.env.resolution:
                 raise ConfigError(f"{path} was trained at {net.geometry.resolution} px; set --env.resolution={net.geometry.resolution}")
         if cfg.test_goals and not q.scaled:
@@ -72,7 +77,7 @@ def main(argv=None) -> int:
                                      journal_dir=Path(cfg.out) / "trials" / "test_goals", env_cfg=cfg.env)
             for name, res in extra.items():
                 methods[name] = {**methods.get(name, {}), **res}
-        header = (f"`{cfg.checkpoint}`" + (f" and `{cfg.ablation_checkpoint}`" if cfg.ablation_checkpoint else "")
+        header = (f"`{','.join(cfg.checkpoint)}`" + (f" and `{','.join(cfg.ablation_checkpoint)}`" if cfg.ablation_checkpoint else "")
                   + f" on `{cfg.env.backend}` at {cfg.env.resolution} px, {cfg.eval.trials} trials per goal, up to "
                   f"{cfg.eval.max_folds} folds, evaluation seed {cfg.eval.seed}.")
         print(header + "\n\n" + write_report(methods, Path(cfg.out), header))

@@ -233,3 +233,51 @@ def test_averaged_policy_is_the_mean_of_one_runs_snapshots(trained, tmp_path):
         save_checkpoint(other, tmp_path / "other.pt")
         with pytest.raises(ValueError, match=r"other\.pt: .*(resolution 64|seed 7).*one training run"):
             average_policies([snaps[0], tmp_path / "other.pt"])
+
+
+def test_an_ensemble_acts_on_the_mean_of_its_members_q_maps(trained, tmp_path):
+    """Several checkpoints act as one net whose Q-maps are the mean of theirs (whole and cropped, so
+    the greedy fold is the argmax of the mean); ``recipes/evaluate.py`` takes them comma-separated,
+    and a member of another resolution is refused by name before any trial."""
+    from foldrl.agent.checkpoints import load_checkpoint, save_checkpoint
+    from foldrl.agent.qfunction import argmax_bins
+    from foldrl.agent.training import load_mean_q
+    from foldrl.data.dataset import FoldDataset
+
+    root, run, _ = trained
+    snaps = [snapshot_steps(run)[k] for k in (2, 6)]
+    td = FoldDataset.open(root / "ds")[torch.arange(0, 40, 4)]
+    td.set("goal_pixels", td["next", "pixels"])
+    members = [load_q(p, "fp32") for p in snaps]
+    mean = load_mean_q(snaps, "fp32")
+    assert mean.net.size == 2
+    with torch.no_grad():
+        for crop in (False, True):
+            parts = [m.all_maps(*m._inputs(td), crop=crop) for m in members]
+            maps, valid = mean.all_maps(*mean._inputs(td), crop=crop)
+            for j in range(len(maps)):
+                expect = (parts[0][0][j] + parts[1][0][j]) / 2
+                seen = valid[j]
+                assert torch.equal(seen, parts[0][1][j])
+                assert torch.allclose(maps[j][seen], expect[seen], atol=1e-6), (crop, j)
+                assert not torch.allclose(maps[j][seen], parts[0][0][j][seen], atol=1e-4)  # the members differ
+        best, _ = mean.greedy(td)
+        ref = argmax_bins([(a + b) / 2 for a, b in zip(parts[0][0], parts[1][0])], parts[0][1])
+        assert torch.equal(best.rot, ref.rot) and torch.equal(best.scale, ref.scale)
+        assert torch.equal(best.row, ref.row) and torch.equal(best.col, ref.col)
+    # a member of another resolution is refused by name
+    state = load_checkpoint(snaps[1])
+    save_checkpoint({**state, "meta": {**state["meta"], "resolution": 64}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match=r"other\.pt: its resolution 64 differs from .*step_2\.pt's 32"):
+        load_mean_q([snaps[0], tmp_path / "other.pt"])
+    args = [sys.executable, "recipes/evaluate.py", f"--checkpoint={snaps[0]},{snaps[1]}", "--eval.trials=1",
+            "--eval.max_folds=1", "--eval.goals=triangle", "--eval.progress=false", "--eval.baselines=",
+            f"--out={tmp_path / 'ev'}"]
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "WANDB_MODE": "disabled"}
+    res = subprocess.run(args, cwd=repo, capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    assert "| goal | scaled 8x3 (mean of 2) |" in (tmp_path / "ev" / "results.md").read_text()
+    bad = subprocess.run([*args[:2], f"--checkpoint={snaps[0]},{tmp_path / 'other.pt'}", *args[3:-1],
+                          f"--out={tmp_path / 'bad'}"], cwd=repo, capture_output=True, text=True, timeout=300, env=env)
+    assert bad.returncode == 2 and "its resolution 64 differs" in bad.stderr and not (tmp_path / "bad" / "trials").exists()

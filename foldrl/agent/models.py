@@ -29,12 +29,14 @@ functional calls. :class:`~foldrl.agent.qfunction.PixelQ` runs it over the bins 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["FoldFCN", "FCNLayers", "check_dilation"]
+__all__ = ["FoldFCN", "FoldFCNEnsemble", "FCNLayers", "MeanOfFCNs", "check_dilation"]
 
 
 def check_dilation(dilation) -> None:
@@ -89,6 +91,28 @@ class FCNLayers(nn.Module):
             return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)[..., :h, :w]
 
 
+class MeanOfFCNs(nn.Module):
+    """Several :class:`FCNLayers` of one shape as one: ``[B, in, H, W]`` -> the mean of their heatmaps.
+    The members run one after another on the same input."""
+
+    def __init__(self, members: Sequence[FCNLayers]) -> None:
+        super().__init__()
+        members = list(members)
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least two networks, got {len(members)}")
+        shapes = [(m.in_channels, m.out_channels, m.dilation) for m in members]
+        for i, shape in enumerate(shapes[1:], start=1):
+            if shape != shapes[0]:
+                raise ValueError(f"ensemble member {i} has (in, out, dilation) {shape}, member 0 {shapes[0]}")
+        self.members = nn.ModuleList(members)
+        first = members[0]
+        self.in_channels, self.out_channels, self.dilation = first.in_channels, first.out_channels, first.dilation
+        self.receptive_field = first.receptive_field
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(x) for m in self.members]).mean(dim=0)
+
+
 class FoldFCN(TensorDictModule):
     """The paper's FCN as a TensorDict module: ``q_input`` -> ``q_heatmaps``."""
 
@@ -110,3 +134,23 @@ class FoldFCN(TensorDictModule):
     @property
     def out_channels(self) -> int:
         return self.module.out_channels
+
+    @property
+    def size(self) -> int:
+        """How many trained networks' heatmaps it gives (their mean): 1 here."""
+        return 1
+
+
+class FoldFCNEnsemble(FoldFCN):
+    """Trained :class:`FoldFCN` s of one shape (e.g. runs of one recipe with other training seeds) as one
+    network whose heatmaps are the mean of theirs: Q-values averaged before the greedy argmax, so
+    that the choices of runs that differ by their seed count alike (an output ensemble; unlike a
+    weight average it needs no shared training run)."""
+
+    def __init__(self, members: Sequence[FoldFCN]) -> None:
+        TensorDictModule.__init__(self, MeanOfFCNs([m.module for m in members]), in_keys=["q_input"],
+                                  out_keys=["q_heatmaps"])
+
+    @property
+    def size(self) -> int:
+        return len(self.module.members)

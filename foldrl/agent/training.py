@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from foldrl.agent.action_grid import ActionGrid
 from foldrl.agent.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from foldrl.agent.compute import COMPUTE_CHOICES, ComputePath, check_device, choose_compute
-from foldrl.agent.models import FoldFCN, check_dilation
+from foldrl.agent.models import FoldFCN, FoldFCNEnsemble, check_dilation
 from foldrl.agent.objectives import FoldDQNLoss
 from foldrl.agent.qfunction import PixelQ
 from foldrl.agent.relabel import HindsightGoals, RandomMirror, RandomRigidShift, check_hindsight
@@ -44,7 +44,7 @@ from foldrl.interrupts import StepBoundary
 from foldrl.run_logger import check_logger, make_logger
 from foldrl.settings import TrainConfig
 
-__all__ = ["TrainConfig", "TrainResult", "average_policies", "check_train_config", "train", "build_q", "load_q"]
+__all__ = ["TrainConfig", "TrainResult", "average_policies", "check_train_config", "train", "build_q", "load_q", "load_mean_q"]
 
 METHODS = ("scaled", "noscale")
 PAPER_EARLY_STOP_LOSS = 0.05  # the paper's rule; the step where it would have fired is recorded whatever early_stop_loss says
@@ -92,6 +92,32 @@ def load_q(checkpoint: str | Path, compute: str = "checkpoint", device: str = "c
     q = build_q(meta["method"], ActionGrid(**meta["grid"]), meta["resolution"], fast=fast, **_network(meta))
     _load_parameters(q, state["q"], checkpoint)
     return q.to(dev)
+
+
+def load_mean_q(checkpoints: list[str | Path], compute: str = "checkpoint", device: str = "cpu") -> PixelQ:
+    """The online Q of one checkpoint (:func:`load_q`), or of several as one: the mean of their Q-maps
+    (:class:`~foldrl.agent.models.FoldFCNEnsemble`), e.g. runs of one recipe trained with other
+    seeds. They must share the method, training grid, resolution, network and compute path; their
+    data and seeds may differ. Anything else is refused by name before any work."""
+    paths = [Path(p) for p in checkpoints]
+    if not paths:
+        raise ValueError("no checkpoint given")
+    qs = [load_q(p, compute, device) for p in paths]
+    if len(qs) == 1:
+        return qs[0]
+
+    def shape(q: PixelQ) -> dict:
+        return {"method": "scaled" if q.scaled else "noscale", "grid": q.grid, "resolution": q.geometry.resolution,
+                "dilation": q.net.dilation, "compute path": "bf16" if q.fast else "fp32"}
+
+    first = shape(qs[0])
+    for path, q in zip(paths[1:], qs[1:]):
+        for key, value in shape(q).items():
+            if value != first[key]:
+                hint = "; choose one with --compute" if key == "compute path" else ""
+                raise ValueError(f"{path}: its {key} {value} differs from {paths[0]}'s {first[key]}{hint}")
+    net = FoldFCNEnsemble([q.net for q in qs])
+    return PixelQ(net, qs[0].grid, qs[0].geometry.resolution, scaled=qs[0].scaled, fast=qs[0].fast).to(qs[0].device)
 
 
 def _training_run(meta: dict) -> dict:
