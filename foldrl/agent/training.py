@@ -110,14 +110,18 @@ def load_mean_q(checkpoints: list[str | Path], compute: str = "checkpoint", devi
         return {"method": "scaled" if q.scaled else "noscale", "grid": q.grid, "resolution": q.geometry.resolution,
                 "dilation": q.net.dilation, "compute path": "bf16" if q.fast else "fp32"}
 
-    first = shape(qs[0])
-    for path, q in zip(paths[1:], qs[1:]):
-        for key, value in shape(q).items():
-            if value != first[key]:
-                hint = "; choose one with --compute" if key == "compute path" else ""
-                raise ValueError(f"{path}: its {key} {value} differs from {paths[0]}'s {first[key]}{hint}")
-    net = FoldFCNEnsemble([q.net for q in qs])
-    return PixelQ(net, qs[0].grid, qs[0].geometry.resolution, scaled=qs[0].scaled, fast=qs[0].fast).to(qs[0].device)
+    _refuse_unlike(paths, [shape(q) for q in qs], lambda key: "; choose one with --compute" if key == "compute path" else "")
+    net = FoldFCNEnsemble([q.net for q in qs])  # the members' weights are on the device already
+    return PixelQ(net, qs[0].grid, qs[0].geometry.resolution, scaled=qs[0].scaled, fast=qs[0].fast)
+
+
+def _refuse_unlike(paths: list[Path], records: list[dict], advice) -> None:
+    """Refuse the first record (one dict per path) that differs from the first path's, naming the path,
+    the key and both values, then ``advice(key)``."""
+    for path, record in zip(paths[1:], records[1:]):
+        for key, value in record.items():
+            if value != records[0][key]:
+                raise ValueError(f"{path}: its {key} {value!r} differs from {paths[0]}'s {records[0][key]!r}{advice(key)}")
 
 
 def _training_run(meta: dict) -> dict:
@@ -139,12 +143,8 @@ def average_policies(paths: list[str | Path]) -> dict:
         raise ValueError(f"averaging needs at least two policies, got {[str(p) for p in paths]}")
     states = [load_checkpoint(p) for p in paths]
     first = states[0]["meta"]
-    run = _training_run(first)
-    for path, state in zip(paths[1:], states[1:]):
-        for key, value in _training_run(state["meta"]).items():
-            if value != run[key]:
-                raise ValueError(f"{path}: its {key} {value!r} differs from {paths[0]}'s {run[key]!r}; "
-                                 "average the snapshots of one training run")
+    _refuse_unlike(paths, [_training_run(state["meta"]) for state in states],
+                   lambda key: "; average the snapshots of one training run")
     q = build_q(first["method"], ActionGrid(**first["grid"]), first["resolution"], fast=False, **_network(first))
     averaged = AveragedModel(q, use_buffers=True)
     for path, state in zip(paths, states):
